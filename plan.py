@@ -1,0 +1,238 @@
+"""
+plan.py -- zero-shot goal-conditioned planning with a trained world model (Sec. 3.3, Table 1).
+
+  python plan.py --vocab 256                 # latest checkpoint under out/, test split
+  python plan.py --ckpt out/ad-e2e-jepa-rollout/ckpt.pt --vocab 1024 --viz 4
+
+For every test scene, with no driving policy at all:
+  1. encode the K+1 context frames and the goal frame I_{t+F} into latents z;
+  2. take N candidates from the trajectory vocabulary (sorted by angle, evenly subsampled)
+     and turn each candidate's poses into actions (Eq. 3);
+  3. roll the world model out F steps for all candidates in one batch (sliding K+1 window);
+  4. cost C^i = || z_{t+F} - zhat^i_{t+F} ||^2 (Eq. 14); pick the argmin (Eq. 15).
+Then score the pick with metrics.py (EPDMS and sub-metrics), the final-pose errors, the hit
+rate of the ground truth among the candidates (Eq. 24) and the planning time. Reference rows
+place the model: a perfect world model (the toy renders the true view at each candidate's final
+pose: the upper bound of ANY world model in this latent space), the pose oracle (the best the
+vocabulary allows), constant velocity and a random candidate.
+"""
+import argparse
+import glob
+import json
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+import data as D
+import metrics as M
+from model import WorldModel
+
+K, F = D.K, D.F
+
+
+def find_latest_ckpt(out="out"):
+    cands = glob.glob(os.path.join(out, "*", "ckpt.pt"))
+    if not cands:
+        raise FileNotFoundError(f"no checkpoint under {out}/: train one with `python train.py --rollout` "
+                                f"or pass --ckpt PATH")
+    return max(cands, key=os.path.getmtime)
+
+
+def load_model(path, device):
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"checkpoint {path} does not exist: train one with `python train.py` or fix --ckpt")
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    model = WorldModel.from_checkpoint(ckpt).to(device).eval()
+    return model, ckpt
+
+
+def candidate_actions(poses):
+    """(N, F, 3) candidate poses P_{t+1..t+F} in the current frame -> (N, F, 3) actions
+    a_t..a_{t+F-1}: prepend P_t = 0 and take Relative of consecutive poses (Eq. 3)."""
+    full = np.concatenate([np.zeros((len(poses), 1, 3)), poses], axis=1)   # (N, F+1, 3)
+    return D.actions_from_poses(full)
+
+
+@torch.no_grad()
+def plan_costs(model, frames, a_hist, cand_poses, batch=1024):
+    """Eq. 14 for every candidate of one scene.
+    frames: (K+2, H, W, 3) uint8 -- the K+1 context frames then the goal frame I_{t+F}
+    a_hist: (K, 3) logged actions a_{t-K..t-1}; cand_poses: (N, F, 3). Returns costs (N,)."""
+    dev = model.action_mean.device
+    x = torch.from_numpy(frames).to(dev).permute(0, 3, 1, 2)[None]         # (1, K+2, 3, H, W)
+    z = model.embed(x)                                                      # (1, K+2, h, w, d)
+    z_ctx, z_goal = z[:, :K + 1], z[:, K + 1]                                # (1, K+1, ...), (1, h, w, d)
+    a_ctx = torch.from_numpy(a_hist).float().to(dev)[None]                  # (1, K, 3)
+    acts = torch.from_numpy(candidate_actions(cand_poses)).float().to(dev)  # (N, F, 3)
+    costs = []
+    for i in range(0, len(acts), batch):
+        z_hat = model.rollout(z_ctx, a_ctx, acts[i:i + batch])              # (n, F, h, w, d)
+        diff = z_hat[:, -1] - z_goal                                         # zhat^i_{t+F} - z_{t+F}
+        costs.append(diff.flatten(1).pow(2).sum(1))                          # Eq. 14
+    return torch.cat(costs).float().cpu().numpy()
+
+
+@torch.no_grad()
+def perfect_costs(model, ds, i, cand_poses, batch=256):
+    """The same cost with the TRUE future: render the camera at each candidate's final pose at
+    time t+F (other agents and lights as logged), embed it, compare with the goal latent."""
+    dev = model.action_mean.device
+    views = ds.render(i, cand_poses[:, -1], F)                               # (N, H, W, 3)
+    goal = ds.frames[ds.win[i, K + F]]
+    zs = []
+    for j in range(0, len(views), batch):
+        x = torch.from_numpy(views[j:j + batch]).to(dev).permute(0, 3, 1, 2)[:, None]
+        zs.append(model.embed(x)[:, 0])
+    zg = model.embed(torch.from_numpy(goal).to(dev).permute(2, 0, 1)[None, None])[:, 0]
+    return (torch.cat(zs) - zg).flatten(1).pow(2).sum(1).cpu().numpy()
+
+
+def table(rows, title):
+    """Print rows in the layout of the paper's Table 1 and Table 4."""
+    print(f"\n{title}")
+    print(f"{'method':28s} {'EPDMS':>6s} {'EPDMS+':>6s} {'time s':>7s} {'FDE':>5s} {'dx':>5s} {'dy':>5s} "
+          f"{'dth':>5s} {'hit1/5 %':>11s}")
+    for name, r in rows:
+        hit = f"{r['hit1']:.1f}/{r['hit5']:.1f}" if r.get("hit1") is not None else "-"
+        tm = f"{r['time_s']:.3f}" if r.get("time_s") is not None else "-"
+        print(f"{name:28s} {r['epdms']:6.1f} {r['epdms_dagger']:6.1f} {tm:>7s} {r['fde']:5.2f} {r['dx']:5.2f} "
+              f"{r['dy']:5.2f} {r['dtheta_deg']:5.1f} {hit:>11s}")
+    print(f"\n{'method (Table 4 layout)':28s} " + " ".join(f"{k.upper():>5s}" for k in
+                                                           ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec")) + "  EPDMS")
+    for name, r in rows:
+        print(f"{name:28s} " + " ".join(f"{r[k]:5.1f}" if r.get(k) is not None else "    -" for k in
+                                        ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec")) + f" {r['epdms']:6.1f}")
+
+
+def summarize(ds, scenes, picks, gt_rank=None, times=None):
+    """Score picked plans {scene: (8, 3)} with metrics.py; EC against the previous scene's pick."""
+    per = []
+    for i in scenes:
+        sc = ds.scoring_scene(i)
+        p = ds.prev[i]
+        prev = (picks[p], ds.scoring_scene(p)) if p in picks else (None, None)
+        per.append(M.score_scene(picks[i], sc, prev_plan=prev[0], prev_scene=prev[1]))
+    out = M.aggregate(per)
+    err = M.displacement_errors(np.stack([picks[i] for i in scenes]), ds.poses[scenes, K + 1:])
+    out.update({k: float(np.mean(v)) for k, v in err.items()})
+    out["goal_dist"] = float(np.linalg.norm(ds.poses[scenes, -1, :2], axis=1).mean())
+    if gt_rank is not None:
+        r = np.array([gt_rank[i] for i in scenes])
+        out["hit1"], out["hit5"] = float((r < 1).mean() * 100), float((r < 5).mean() * 100)
+    out["time_s"] = float(np.median(times)) if times else None
+    out["scenes"] = len(scenes)
+    return out
+
+
+def viz(ds, i, cand, costs, pick, path):
+    """Figure-4 style picture: context frame, goal frame, BEV with candidates coloured by cost
+    (blue = low, red = high), the selection (green) and the ground truth (red, drawn by draw_bev)."""
+    from PIL import Image
+    H, W = ds.frames.shape[1:3]
+    order = np.argsort(-costs)                        # draw the best last, on top
+    r = (np.argsort(np.argsort(costs)) / max(len(costs) - 1, 1))[order]
+    cols = [(int(255 * v), 60, int(255 * (1 - v))) for v in r]
+    bev = D.draw_bev(ds, i, size=2 * H * 2, trajs=list(cand[order]) + [pick], colors=cols + [(0, 230, 0)])
+    im = Image.new("RGB", (2 * W + bev.size[0], bev.size[1]), "white")
+    im.paste(Image.fromarray(ds.frames[ds.win[i, K]]).resize((2 * W, 2 * H)), (0, 0))
+    im.paste(Image.fromarray(ds.frames[ds.win[i, K + F]]).resize((2 * W, 2 * H)), (0, 2 * H))
+    im.paste(bev, (2 * W, 0))
+    im.save(path)
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description="Zero-shot goal-conditioned planning over the trajectory vocabulary.")
+    ap.add_argument("--ckpt", default=None, help="checkpoint (default: the most recent out/*/ckpt.pt)")
+    ap.add_argument("--data", default=None, help="dataset folder (default: the one the checkpoint was trained on)")
+    ap.add_argument("--vocab", type=int, default=256, help="number of candidates N (256 .. 8192)")
+    ap.add_argument("--split", default="test", help="train | val | test")
+    ap.add_argument("--scenes", type=int, default=0, help="evaluate N evenly spaced scenes (0 = all)")
+    ap.add_argument("--perfect-scenes", type=int, default=50,
+                    help="scenes for the perfect-world-model row (it renders N views per scene; 0 = skip)")
+    ap.add_argument("--batch", type=int, default=1024, help="candidates per rollout batch")
+    ap.add_argument("--device", default="auto", help="auto | cpu | cuda | mps")
+    ap.add_argument("--viz", type=int, default=0, help="write K Figure-4 style PNGs")
+    ap.add_argument("--json", default=None, help="results path (default <run dir>/plan_vocab<N>_<split>.json)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the random-candidate baseline")
+    return ap.parse_args(argv)
+
+
+if __name__ == "__main__":
+    args = parse_args()
+    device = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        ckpt_path = args.ckpt or find_latest_ckpt()
+        model, ckpt = load_model(ckpt_path, device)
+        data_dir = args.data or ckpt["data"]
+        ds = D.Dataset(data_dir, args.split)
+        vocab = D.subsample_vocab(D.load_vocab(data_dir), args.vocab)        # (N, F, 3)
+    except (FileNotFoundError, D.DataError, ValueError) as e:
+        sys.exit(f"error: {e}")
+    H, W = ds.frames.shape[1:3]
+    if (H, W) != (model.cfg.img_h, model.cfg.img_w):
+        sys.exit(f"error: {data_dir} has {H}x{W} frames but the checkpoint expects {model.cfg.img_h}x"
+                 f"{model.cfg.img_w}: use the dataset the model was trained on (--data)")
+    if ds.meta["settings_hash"] != ckpt["data_hash"]:
+        print(f"note: planning on {data_dir} ({ds.meta['settings_hash']}), the model was trained on "
+              f"{ckpt['data']} ({ckpt['data_hash']})")
+    scenes = np.arange(len(ds)) if args.scenes <= 0 else np.unique(np.linspace(0, len(ds) - 1, args.scenes).astype(int))
+    variant = model.cfg.variant
+    print(f"planning with {variant} ({ckpt_path}) on {len(scenes)} {args.split} scenes, {len(vocab)} candidates, {device}")
+
+    # --- the world model plans ---------------------------------------------------------------
+    picks, ranks, times = {}, {}, []
+    run_dir = os.path.dirname(ckpt_path)
+    viz_scenes = set(scenes[np.linspace(0, len(scenes) - 1, args.viz).astype(int)]) if args.viz else set()
+    for n, i in enumerate(scenes):
+        frames = ds.frames[ds.win[i, [0, 1, 2, 3, K + F]]]                     # context + goal
+        cand = np.concatenate([vocab, ds.poses[i, K + 1:][None]])             # + ground truth (hit rate)
+        t0 = time.perf_counter()
+        costs = plan_costs(model, frames, ds.actions[i, :K], cand, args.batch)
+        sel = int(np.argmin(costs[:-1]))                                      # Eq. 15 over V_sampled
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        if n >= 2:
+            times.append(time.perf_counter() - t0)                            # median after warm-up
+        picks[i] = vocab[sel]
+        ranks[i] = int((costs[:-1] <= costs[-1]).sum())                       # Eq. 24: ties count against
+        if i in viz_scenes:
+            viz(ds, i, vocab, costs[:-1], vocab[sel], os.path.join(run_dir, f"plan_viz_{i}.png"))
+        if (n + 1) % 100 == 0:
+            print(f"  {n + 1}/{len(scenes)} scenes")
+    results = summarize(ds, scenes, picks, ranks, times)
+
+    # --- reference rows ----------------------------------------------------------------------
+    rng = np.random.default_rng(args.seed)
+    base = {}
+    gt_end = ds.poses[scenes, -1]
+    d_end = np.linalg.norm(vocab[None, :, -1, :2] - gt_end[:, None, :2], axis=-1)  # (S, N)
+    base["pose oracle"] = summarize(ds, scenes, {i: vocab[j] for i, j in zip(scenes, d_end.argmin(1))})
+    cv = {}
+    for i in scenes:   # constant velocity: repeat the last logged action a_{t-1}
+        a = np.repeat(ds.actions[i, K - 1][None], F, axis=0)
+        cv[i] = D.poses_from_actions(a[None])[0]
+    base["constant velocity"] = summarize(ds, scenes, cv)
+    base["random candidate"] = summarize(ds, scenes, {i: vocab[rng.integers(len(vocab))] for i in scenes})
+    if args.perfect_scenes > 0:
+        ps = scenes[np.unique(np.linspace(0, len(scenes) - 1, min(args.perfect_scenes, len(scenes))).astype(int))]
+        pp, pr = {}, {}
+        for i in ps:
+            cand = np.concatenate([vocab, ds.poses[i, K + 1:][None]])
+            c = perfect_costs(model, ds, i, cand)
+            pp[i], pr[i] = vocab[int(np.argmin(c[:-1]))], int((c[:-1] <= c[-1]).sum())
+        base[f"perfect world model ({len(ps)} sc.)"] = summarize(ds, ps, pp, pr)
+        base[f"learned model, same {len(ps)} sc."] = summarize(ds, ps, picks, ranks)
+
+    results.update(vocab=len(vocab), model=variant, ckpt=ckpt_path, split=args.split, device=device,
+                   baselines=base)
+    table([(variant + (" + rollout" if ckpt["config"]["rollout"] else ""), results)] + list(base.items()),
+          f"zero-shot planning, {args.split} split, {len(vocab)} candidates ({device})")
+    path = args.json or os.path.join(run_dir, f"plan_vocab{len(vocab)}_{args.split}.json")
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(results, fh, indent=1)
+    os.replace(tmp, path)
+    print(f"\nwrote {path}")

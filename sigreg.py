@@ -1,0 +1,159 @@
+"""
+SIGReg: Sketched Isotropic Gaussian Regularization (LeJEPA, Balestriero & LeCun 2025), the
+anti-collapse term of AD-E2E-JEPA, Eq. (eq:sigreg) of the paper, with the settings of its
+Appendix "SIGReg Configuration Details" (17 knots on [0, 3], M = 1024 directions).
+
+The idea: embeddings should look like samples of an isotropic standard Gaussian. Checking that
+in D dimensions is hard, but by Cramer-Wold it is enough that every 1-D projection <z, u> is
+N(0, 1). So we project the batch on M random unit directions u^(m) and, per direction, run the
+univariate Epps-Pulley test T, which compares the empirical characteristic function (ECF) of
+the projections with the standard normal's, phi(t) = exp(-t^2 / 2). The paper's loss is
+
+    L_SIGReg = 1 / (L M) * sum_{l=1..L} sum_{m=1..M} T({ <z_{l,b}, u^(m)> }_{b=1..B})    (eq:sigreg)
+
+where l runs over the L = N H' W' independent groups (time steps x patch locations) and b over
+the batch. The input is NOT centered or standardized: a wrong mean or scale is penalized too.
+
+Usage (z is (L, B, D): L groups of B samples of dimension D; returns a float32 scalar):
+    sigreg = SIGReg()                       # knots=17, t_max=3.0, num_directions=1024
+    loss = mse + 0.09 * sigreg(z, generator=torch.Generator().manual_seed(step))
+Under torchrun / DDP the batch dimension is split across ranks and the value and gradients are
+those of the full global batch (see forward). Demo of the closed-form values: python sigreg.py
+"""
+
+import torch
+import torch.distributed as dist
+
+
+def epps_pulley_weights(knots=17, t_max=3.0):
+    """Knots t_k = linspace(0, t_max, knots) and quadrature weights w_k, both (K,) float32."""
+    t = torch.linspace(0.0, t_max, knots, dtype=torch.float64)
+    dt = t_max / (knots - 1)
+    # The integrand |ECF(t) - phi(t)|^2 is even in t, so the integral over [-t_max, t_max] is
+    # twice the one over [0, t_max]. Trapezoid rule on [0, t_max]: dt/2 at the two ends, dt
+    # inside; doubled: c_k * dt with c = 1 at the ends, 2 inside. Times the window exp(-t^2/2).
+    # w = 0.1875, 0.368466, 0.349538, ..., 0.007184, 0.002083; sum 2.49967 (~ sqrt(2 pi)).
+    c = torch.full((knots,), 2.0, dtype=torch.float64)
+    c[0] = c[-1] = 1.0
+    w = c * dt * torch.exp(-0.5 * t**2)
+    return t.float(), w.float()
+
+
+def _distributed():
+    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
+
+
+class SIGReg(torch.nn.Module):
+    def __init__(self, knots=17, t_max=3.0, num_directions=1024):
+        super().__init__()
+        assert knots >= 2 and t_max > 0 and num_directions >= 1, "need knots>=2, t_max>0, M>=1"
+        self.num_directions = num_directions
+        t, w = epps_pulley_weights(knots, t_max)
+        # Buffers (not parameters) so that .to(device) moves them; not persistent, so they stay
+        # out of checkpoints: they are a pure function of (knots, t_max).
+        self.register_buffer("t", t, persistent=False)  # (K,)
+        self.register_buffer("weights", w, persistent=False)  # (K,)
+        self.register_buffer("phi", torch.exp(-0.5 * t**2), persistent=False)  # (K,) N(0,1) CF
+
+    def forward(self, z, directions=None, generator=None):
+        """
+        z: (L, B, D) embeddings, L independent groups of B samples (the batch) of dimension D.
+        directions: optional (D, M) matrix with unit columns. If None, M = num_directions
+            columns are drawn from `generator` (a torch.Generator, any device) or, if that is
+            None too, from the global RNG. Pass the same directions (or a generator seeded the
+            same way, e.g. with the step) on every rank under DDP.
+        Returns a 0-d tensor: the statistic averaged over groups and directions, in float32
+        (float64 if z is float64).
+        """
+        if z.dim() != 3 or z.shape[1] < 2:
+            raise ValueError(
+                f"SIGReg expects z of shape (L, B, D) = (groups, batch, dim) with B >= 2, got "
+                f"{tuple(z.shape)}. ---> HINT: for global embeddings (B, D) pass z[None]; for "
+                f"patch embeddings (B, T, N, D) pass z.permute(1, 2, 0, 3).reshape(T * N, B, D)."
+            )
+        L, B, D = z.shape  # groups, (local) batch, embedding dim
+        # Low precision (bf16/fp16) is not enough for cos/sin of t*x and N * tiny differences.
+        dtype = torch.promote_types(z.dtype, torch.float32)
+        z = z.to(dtype)
+        distributed = _distributed()
+
+        if directions is None:
+            if distributed and generator is None:
+                raise ValueError(
+                    "SIGReg under torch.distributed needs the same directions on every rank, "
+                    "but the global RNG usually differs per rank. ---> HINT: pass "
+                    "generator=torch.Generator().manual_seed(step) (same seed on all ranks) "
+                    "or pass directions=... explicitly."
+                )
+            # Gaussian columns normalized to unit length are uniform on the sphere S^{D-1}.
+            # Drawn on the generator's own device (so a CPU generator works with CUDA inputs),
+            # then moved; the clamp guards the (measure-zero) all-zero column.
+            gen_device = generator.device if generator is not None else "cpu"
+            u = torch.randn(D, self.num_directions, generator=generator, device=gen_device)
+            directions = u / u.norm(dim=0, keepdim=True).clamp_min(1e-12)  # (D, M)
+        if directions.dim() != 2 or directions.shape[0] != D:
+            raise ValueError(
+                f"directions must be (D, M) = ({D}, M) with unit columns, got "
+                f"{tuple(directions.shape)}. ---> HINT: directions = u / u.norm(dim=0)"
+            )
+        directions = directions.to(device=z.device, dtype=dtype)
+        t = self.t.to(device=z.device, dtype=dtype)  # (K,)
+        w = self.weights.to(device=z.device, dtype=dtype)  # (K,)
+        phi = self.phi.to(device=z.device, dtype=dtype)  # (K,)
+
+        # Projections x_{l,b,m} = <z_{l,b}, u^(m)>, then the arguments t_k * x.
+        x = z @ directions  # (L, B, M)
+        tx = x.unsqueeze(-1) * t  # (L, B, M, K); memory ~ L*B*M*K floats, the peak of the loss
+        # Sums over the batch of cos(t x) and sin(t x): the ECF's real and imaginary parts
+        # before dividing by N. Stacked so that DDP needs a single collective.
+        sums = torch.stack([tx.cos().sum(dim=1), tx.sin().sum(dim=1)])  # (2, L, M, K)
+        n = torch.tensor(float(B), device=z.device, dtype=dtype)  # samples in the batch
+
+        if distributed:
+            # The batch is split across ranks, but T is defined on the GLOBAL batch, so the
+            # ECF is mean over all N = sum_r B_r samples: all-reduce the local sums and N.
+            #  - Computing T per rank on the local batch instead would change the loss with
+            #    the GPU count: T = N * (deviation) + (Gaussian floor), so its strength scales
+            #    with the local N and a fixed lambda means something else on 1 vs 8 GPUs.
+            #  - The plain dist.all_reduce is invisible to autograd: the gradient then flows
+            #    only through this rank's own term, i.e. it is dT/dz_r, and DDP's gradient
+            #    averaging divides it by the world size W: W times too small.
+            #  - The autograd-aware all_reduce sums the gradient over ranks in backward. Every
+            #    rank computes the same T, so each rank's z_r gets W * dT/dz_r, and DDP's mean
+            #    over ranks brings the parameter gradient back to exactly dT/dtheta.
+            # This is a collective: every rank must call forward, with the same L, M, K.
+            # torch 2.13 marks this all_reduce deprecated (FutureWarning) in favour of
+            # torch.distributed._functional_collectives.all_reduce, but that one has no
+            # autograd formula: using it would silently bring back the wrong gradient.
+            import torch.distributed.nn.functional as dist_fn  # not loaded by torch.distributed
+
+            sums = dist_fn.all_reduce(sums)  # (2, L, M, K) global sums, gradient-aware
+            dist.all_reduce(n)  # no gradient needed for the count
+        ecf_re, ecf_im = sums / n  # each (L, M, K): ECF(t_k) = mean_b exp(i t_k x_b)
+
+        # Epps-Pulley: T = N * integral w(t) |ECF(t) - phi(t)|^2 dt
+        #               ~ N * sum_k w_k [(Re ECF(t_k) - phi(t_k))^2 + (Im ECF(t_k))^2]
+        # (phi is real: the standard normal is symmetric). The factor N makes T converge to a
+        # distribution under H0 instead of shrinking like 1/N; it also means the non-Gaussian
+        # part of T grows linearly with the batch size, which is why lambda is retuned with B.
+        err = (ecf_re - phi) ** 2 + ecf_im**2  # (L, M, K)
+        stat = n * (err * w).sum(dim=-1)  # (L, M): T for every group and direction
+        # Eq. (eq:sigreg): average over the L groups and the M directions.
+        return stat.mean()
+
+
+if __name__ == "__main__":
+    # Closed forms: for x_b ~ N(0, s^2) i.i.d., E ECF(t) = exp(-s^2 t^2 / 2) =: psi(t) and
+    # E|ECF - phi|^2 = (psi - phi)^2 + (1 - psi^2) / N, so
+    # E T = N sum_k w_k (psi_k - phi_k)^2 + sum_k w_k (1 - psi_k^2)
+    torch.manual_seed(0)
+    sigreg = SIGReg()
+    t, w = epps_pulley_weights()
+    print("weights", [round(v, 6) for v in w.tolist()], "sum", round(w.sum().item(), 5))
+    L, B, D = 16, 128, 32
+    for name, s in [("N(0, I)", 1.0), ("N(0, 4I)", 2.0), ("N(0, I/4)", 0.5), ("zeros", 0.0)]:
+        psi, phi = torch.exp(-0.5 * s**2 * t**2), torch.exp(-0.5 * t**2)
+        expected = B * (w * (psi - phi) ** 2).sum() + (w * (1 - psi**2)).sum()
+        measured = sigreg(s * torch.randn(L, B, D))
+        print(f"{name:10s} B={B}: closed form {expected.item():8.4f}, "
+              f"measured {measured.item():8.4f}")

@@ -1,0 +1,149 @@
+"""data.py: pose algebra, windows, camera geometry, lights, determinism, vocabulary, bad input."""
+import hashlib
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import data as D
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_action_pose_round_trip():
+    rng = np.random.default_rng(0)
+    poses = np.cumsum(rng.normal(size=(5, 9, 3)) * [2, 0.5, 0.2], axis=1)
+    poses[:, 0] = 0.0                                           # P_t = 0
+    poses[..., 2] = D.wrap_angle(poses[..., 2])
+    a = D.actions_from_poses(poses)                             # Eq. 3
+    back = D.poses_from_actions(a)
+    assert np.allclose(back, poses[:, 1:], atol=1e-9)
+    # Relative is expressed in the frame of P_t: moving "forward" while facing +y is +dx.
+    a1 = D.relative(np.array([3.0, 4.0, np.pi / 2]), np.array([3.0, 6.0, np.pi / 2]))
+    assert np.allclose(a1, [2.0, 0.0, 0.0], atol=1e-12)
+
+
+def test_windows_stay_inside_one_log(tiny_data):
+    ds = D.Dataset(tiny_data, "train")
+    starts = np.cumsum([0] + [(len(l["ego"]) - 1) // D.STEP + 1 for l in ds.logs])
+    frame_log = np.searchsorted(starts, np.arange(starts[-1]), side="right") - 1
+    assert (frame_log[ds.win] == ds.log_id[:, None]).all()     # never crosses a log boundary
+    assert (np.diff(ds.win, axis=1) == 1).all()                 # consecutive 2 Hz frames
+    assert np.allclose(ds.poses[:, D.K], 0.0)                   # P_t = 0 in the current frame
+    # neighbours for EC are the scene 0.5 s earlier in the same log
+    p = ds.prev[ds.prev >= 0]
+    assert (ds.win[ds.prev >= 0, 0] - ds.win[p, 0] == 1).all()
+
+
+def test_camera_geometry():
+    cam = D.Camera(D.CameraConfig(supersample=1))
+    uv, z = cam.project(np.array([[d, 0.0, 0.0] for d in (5.0, 10.0, 20.0, 40.0, 80.0)]))
+    assert np.allclose(uv[:, 0], cam.W / 2)                     # straight ahead: centre column
+    assert (np.diff(uv[:, 1]) < 0).all()                        # rises with distance ...
+    horizon = cam.cy - cam.f * np.tan(cam.pitch)
+    assert (uv[:, 1] > horizon).all() and uv[-1, 1] - horizon < 3.0   # ... towards the horizon
+    # and the pixel-to-ground lookup agrees with the projection
+    v = int(uv[1, 1]); u = int(uv[1, 0])
+    assert abs(cam.ground[v, u, 0] - 10.0) < 1.0 and abs(cam.ground[v, u, 1]) < 0.2
+
+
+def test_traffic_light_pixel_follows_state():
+    wc, cc = D.WorldConfig(grid=3, n_agents=0), D.CameraConfig()
+    m = D.build_map(7, wc)
+    m["boxes"] = m["boxes"][:0]                                  # nothing to occlude the light
+    w = D.World(m, wc, cc)
+    head = m["light_heads"][0]
+    pose = np.array([head[0] - 30.0, head[1], 0.0])               # 30 m before it, facing it
+    cam = w.camera()
+    uv, _ = cam.project(np.array([[30.0, 0.0, 4.6]]))
+    u, v = (uv[0] / cc.supersample).astype(int)
+    lights = np.zeros(len(m["light_heads"]), int)
+    expect = {D.GREEN: 1, D.RED: 0}                               # dominant channel
+    for state, ch in expect.items():
+        img = w.render(pose, np.zeros((0, 5)), np.zeros((0, 3)), lights + state)
+        px = img[v, u].astype(int)
+        assert px.argmax() == ch, (state, px)
+    yellow = w.render(pose, np.zeros((0, 5)), np.zeros((0, 3)), lights + D.YELLOW)[v, u].astype(int)
+    assert yellow[0] > 150 and yellow[1] > 120 and yellow[2] < 100
+
+
+def _tree_digest(root):
+    h = hashlib.sha256()
+    for dp, dn, fn in sorted(os.walk(root)):
+        dn.sort()
+        for f in sorted(fn):
+            p = os.path.join(dp, f)
+            h.update(os.path.relpath(p, root).encode())
+            if f == "dataset.json":                               # timings differ run to run
+                meta = json.load(open(p)); meta.pop("seconds")
+                h.update(json.dumps(meta, sort_keys=True).encode())
+            else:
+                h.update(open(p, "rb").read())
+    return h.hexdigest()
+
+
+def test_determinism_and_worker_count(tiny_data, tmp_path):
+    other = str(tmp_path / "again")
+    D.build_dataset(other, D.DataConfig.tiny(), workers=1, verbose=False)   # 1 worker vs 2
+    assert _tree_digest(other) == _tree_digest(tiny_data)
+    v1 = D.build_vocab(D.Dataset(other, "train").poses[:, D.K + 1:], 16, seed=3)
+    v2 = D.build_vocab(D.Dataset(other, "train").poses[:, D.K + 1:], 16, seed=3)
+    assert np.array_equal(v1, v2)
+
+
+def test_vocab_sort_and_subsample(tiny_data):
+    V = D.load_vocab(tiny_data)
+    assert V.shape == (64, D.F, 3)
+    key = D.endpoint_angle(V)
+    assert (np.diff(key) >= 0).all()                              # sorted by endpoint angle
+    fake = np.concatenate([np.zeros((1, D.F, 3)), V])             # a stop anchor sorts first
+    fake = fake[np.argsort(D.endpoint_angle(fake), kind="stable")]
+    for n in (1, 8, 17, 64):
+        sub = D.subsample_vocab(fake, n)
+        assert len(sub) == n
+        idx = [int(np.flatnonzero((fake == s).all((1, 2)))[0]) for s in sub]
+        assert idx == sorted(idx)
+        if n > 1:
+            gaps = np.diff(idx)
+            assert gaps.max() - gaps.min() <= 1                    # evenly spaced
+            assert np.linalg.norm(sub[0, -1, :2]) < D.STOP_RADIUS   # the stop is kept
+    with pytest.raises(D.DataError, match="larger than the vocabulary"):
+        D.subsample_vocab(V, 65)
+    with pytest.raises(D.DataError, match="positive integer"):
+        D.subsample_vocab(V, 0)
+    with pytest.raises(D.DataError, match="clusters"):
+        D.build_vocab(np.zeros((10, D.F, 3)), 11)
+
+
+def test_bad_input(tmp_path, tiny_data):
+    with pytest.raises(D.DataError, match="does not exist"):
+        D.build_dataset(str(tmp_path / "missing" / "x"), D.DataConfig.tiny(), verbose=False)
+    with pytest.raises(D.DataError, match="cannot be rendered"):
+        D.build_dataset(str(tmp_path / "x"), D.DataConfig.tiny().__class__(camera=D.CameraConfig(height=10)),
+                        verbose=False)
+    bad = tmp_path / "corrupt"
+    bad.mkdir()
+    (bad / "dataset.json").write_text("{not json")
+    with pytest.raises(D.DataError, match="corrupt"):
+        D.build_dataset(str(bad), D.DataConfig.tiny(), verbose=False)
+    with pytest.raises(D.DataError, match="no readable dataset"):
+        D.Dataset(str(tmp_path / "nothing"), "train")
+    cfg = D.DataConfig.tiny(); cfg.vocab_size = 10 ** 6
+    with pytest.raises(D.DataError, match="larger than the"):
+        D.build_dataset(str(tmp_path / "big"), cfg, verbose=False)
+    assert not any(p.name.startswith("big") for p in tmp_path.iterdir() if p.name == "big")  # nothing left looking complete
+
+
+def test_tiny_cli_builds_and_loads(tmp_path):
+    out = str(tmp_path / "cli")
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "--tiny", "--out", out, "--workers", "2"],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    ds = D.Dataset(out, "test")
+    assert len(ds) > 0 and ds.frames.shape[1:] == (64, 128, 3)
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "--out", str(tmp_path / "no" / "such")],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode != 0 and "does not exist" in r.stderr and len(r.stderr.strip().splitlines()) == 1

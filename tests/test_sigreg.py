@@ -1,0 +1,186 @@
+"""
+Tests for sigreg.py against independent references: the closed-form values of the Epps-Pulley
+statistic (REFERENCE.md, "SIGReg"), a direct float64 numpy transcription of the formula, and a
+2-process gloo run (CPU) against the single-process value and gradient on the full batch.
+Run: python -m pytest -q tests/test_sigreg.py
+"""
+
+import math
+import os
+import socket
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # repo root, for `import sigreg`
+from sigreg import SIGReg, epps_pulley_weights  # noqa: E402
+
+
+def unit_directions(D, M, seed):
+    u = torch.randn(D, M, generator=torch.Generator().manual_seed(seed))
+    return u / u.norm(dim=0, keepdim=True)  # (D, M)
+
+
+def test_weights():
+    t, w = epps_pulley_weights()
+    assert t.shape == w.shape == (17,) and t[1].item() == pytest.approx(0.1875)
+    expected_head = [0.1875, 0.368466, 0.349538, 0.320129]
+    assert w[:4].tolist() == pytest.approx(expected_head, rel=1e-5)
+    assert w[-2:].tolist() == pytest.approx([0.007184, 0.002083], rel=1e-4)  # 6 printed digits
+    assert w.sum().item() == pytest.approx(2.49967, rel=1e-5)
+    # The module uses the same numbers, and .to() carries them (they are buffers).
+    assert torch.equal(SIGReg().weights, w)
+
+
+def test_zero_input_is_exact_and_has_no_gradient():
+    # Collapse: ECF = 1 at every knot, so T = N * sum_k w_k (1 - phi_k)^2 = 0.402048 * N, and
+    # d/dx of cos(tx) and sin(tx)^2 both vanish at x = 0: SIGReg cannot push zeros apart.
+    B = 128
+    z = torch.zeros(3, B, 8, requires_grad=True)
+    loss = SIGReg(num_directions=32)(z, generator=torch.Generator().manual_seed(0))
+    loss.backward()
+    assert loss.item() == pytest.approx(0.402048 * B, rel=1e-5)  # 51.462
+    assert torch.count_nonzero(z.grad) == 0
+
+
+def test_standard_gaussian_floor():
+    # Under H0 E[T] = sum_k w_k (1 - exp(-t_k^2)) = 1.0525 for any N. One call with
+    # L=64, B=128, D=16, M=256 has std 0.021 over 40 seeds (measured); the mean of 4 calls has
+    # std ~0.011, so the 0.05 tolerance is ~5 sigma, while a wrong N scaling or a missing
+    # weight would move it far more.
+    sigreg = SIGReg(num_directions=256)
+    g = torch.Generator().manual_seed(0)
+    vals = [sigreg(torch.randn(64, 128, 16, generator=g), generator=g).item() for _ in range(4)]
+    assert np.mean(vals) == pytest.approx(1.0525, abs=0.05)
+
+
+@pytest.mark.parametrize(
+    "std, slope, floor, tol32, tol256",
+    # E[T] = N sum w (psi - phi)^2 + sum w (1 - psi^2), psi(t) = exp(-std^2 t^2 / 2).
+    # Tolerances are ~4-5x the std of one call measured over 30 seeds at L=32, D=16, M=256:
+    # std 2: 0.13 (B=32), 0.27 (B=256); std 0.5: 0.05 (B=32), 0.13 (B=256).
+    [(2.0, 0.23609, 1.664, 0.6, 1.2), (0.5, 0.15119, 0.4535, 0.25, 0.6)],
+)
+def test_wrong_scale_grows_linearly_with_batch(std, slope, floor, tol32, tol256):
+    sigreg = SIGReg(num_directions=256)
+    g = torch.Generator().manual_seed(1)
+    for B, tol in [(32, tol32), (256, tol256)]:
+        value = sigreg(std * torch.randn(32, B, 16, generator=g), generator=g).item()
+        assert value == pytest.approx(slope * B + floor, abs=tol), (std, B)
+
+
+def test_matches_direct_formula_and_group_mean():
+    L, B, D, M = 5, 12, 6, 7
+    z = torch.randn(L, B, D, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    u = unit_directions(D, M, seed=3).double()
+    sigreg = SIGReg(num_directions=M)
+    batched = sigreg(z, directions=u)
+    # Independent transcription: complex ECF, per group and direction, in float64 numpy.
+    t = np.linspace(0, 3, 17)
+    w = np.where((t == 0) | (t == 3), 1.0, 2.0) * 0.1875 * np.exp(-t**2 / 2)
+    ref = []
+    for l in range(L):
+        for m in range(M):
+            x = z[l].numpy() @ u[:, m].numpy()  # (B,)
+            ecf = np.exp(1j * np.outer(t, x)).mean(axis=1)  # (K,)
+            ref.append(B * np.sum(w * np.abs(ecf - np.exp(-t**2 / 2)) ** 2))
+    assert batched.item() == pytest.approx(np.mean(ref), rel=1e-6)
+    # Groups are independent: one (L, B, D) call == mean of L single-group calls.
+    looped = torch.stack([sigreg(z[l : l + 1], directions=u) for l in range(L)]).mean()
+    assert batched.item() == pytest.approx(looped.item(), rel=1e-10)
+
+
+def test_input_checks_and_dtypes():
+    sigreg = SIGReg(num_directions=8)
+    with pytest.raises(ValueError, match=r"\(L, B, D\)"):
+        sigreg(torch.randn(16, 4))  # (B, D) without the group axis
+    with pytest.raises(ValueError, match="B >= 2"):
+        sigreg(torch.randn(3, 1, 4))
+    with pytest.raises(ValueError, match=r"\(D, M\)"):
+        sigreg(torch.randn(3, 8, 4), directions=torch.randn(5, 8))
+    out = sigreg(torch.randn(3, 8, 4).bfloat16())
+    assert out.dtype == torch.float32 and out.dim() == 0
+
+
+def test_sgd_pulls_scale_toward_one():
+    # Embeddings with std 3; a learnable scale should shrink them to std ~1 (measured: 0.99
+    # after 10 steps at lr 1e-3, loss 67 -> ~1.1, the Gaussian floor).
+    x = 3 * torch.randn(8, 128, 16, generator=torch.Generator().manual_seed(4))
+    scale = torch.nn.Parameter(torch.ones(()))
+    opt = torch.optim.SGD([scale], lr=1e-3)
+    sigreg, g = SIGReg(num_directions=64), torch.Generator().manual_seed(5)
+    losses = []
+    for _ in range(10):
+        loss = sigreg(scale * x, generator=g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < losses[0] / 10
+    assert abs((scale * x).std().item() - 1.0) < 0.1
+
+
+# ---- distributed: 2 CPU processes over gloo on loopback == 1 process on the full batch ----
+
+L_, B_, D_, M_ = 4, 16, 8, 32  # groups, global batch (split in two), dim, directions
+
+
+def full_batch():
+    return torch.randn(L_, B_, D_, generator=torch.Generator().manual_seed(6))
+
+
+def _ddp_worker(rank, world_size, port, out_dir):
+    import torch.distributed as dist
+
+    # One intra-op thread per process: 2 processes on 2 cores, and with the default thread
+    # pool a worker aborted at interpreter exit ("terminate called without an active
+    # exception") in ~1 of 30 runs on torch 2.13 CPU; 0 of 40 with this line.
+    torch.set_num_threads(1)
+    if os.path.exists("/sys/class/net/lo"):
+        os.environ["GLOO_SOCKET_IFNAME"] = "lo"  # keep gloo on loopback
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank,
+                            world_size=world_size)
+    try:
+        sigreg = SIGReg(num_directions=M_)
+        with pytest.raises(ValueError, match="generator"):
+            sigreg(full_batch())  # global RNG differs per rank: refused
+        h = B_ // world_size
+        shard = full_batch()[:, rank * h : (rank + 1) * h].clone().requires_grad_(True)
+        scale = torch.nn.Parameter(torch.tensor(1.5))  # a shared "model" parameter
+        loss = sigreg(scale * shard, generator=torch.Generator().manual_seed(7))  # "step 7"
+        loss.backward()
+        # What DDP does to parameter gradients: average over ranks.
+        dist.all_reduce(scale.grad)
+        scale.grad /= world_size
+        torch.save({"loss": loss.detach(), "shard_grad": shard.grad, "scale_grad": scale.grad},
+                   os.path.join(out_dir, f"rank{rank}.pt"))
+    finally:
+        dist.destroy_process_group()
+
+
+def test_distributed_matches_single_process(tmp_path):
+    with socket.socket() as s:  # a free loopback port
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    world_size = 2
+    torch.multiprocessing.spawn(_ddp_worker, args=(world_size, port, str(tmp_path)),
+                                nprocs=world_size)
+
+    z = full_batch().requires_grad_(True)
+    scale = torch.nn.Parameter(torch.tensor(1.5))
+    loss = SIGReg(num_directions=M_)(scale * z, generator=torch.Generator().manual_seed(7))
+    loss.backward()
+    h = B_ // world_size
+    for rank in range(world_size):
+        r = torch.load(tmp_path / f"rank{rank}.pt")
+        assert r["loss"].item() == pytest.approx(loss.item(), rel=1e-5)
+        # The autograd-aware all_reduce hands every rank W * dT/dz_shard (see sigreg.py); after
+        # DDP's 1/W averaging that is exactly the full-batch gradient, checked on the parameter.
+        shard_grad = z.grad[:, rank * h : (rank + 1) * h]
+        torch.testing.assert_close(r["shard_grad"] / world_size, shard_grad, rtol=1e-5,
+                                   atol=1e-6)
+        assert r["scale_grad"].item() == pytest.approx(scale.grad.item(), rel=1e-5)
+    assert not math.isclose(scale.grad.item(), 0.0, abs_tol=1e-3)  # a non-trivial gradient

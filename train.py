@@ -1,0 +1,381 @@
+"""
+train.py -- train an action-conditioned JEPA world model on the toy driving logs.
+
+  python train.py                    # AD-E2E-JEPA, single-step loss (Eq. 12)
+  python train.py --rollout          # + teacher-forcing and rollout losses (Eq. 13, App. Eqs. 15-21)
+  python train.py --model jepa-wm    # the paper's baselines: jepa-wm, dino-wm, lewm
+  python train.py --no-sigreg        # the ablation the paper does not show (lambda = 0)
+  torchrun --nproc_per_node=2 train.py --rollout   # data-parallel, as in nanoGPT
+
+The script reads top to bottom: arguments, distributed setup, data (built if missing), the
+frozen encoder's features (computed once and cached: the encoder never changes), the model,
+the loop, the report. One checkpoint file out/<run>/ckpt.pt holds everything needed to
+resume (bit-exactly on CPU) or to rebuild the model.
+"""
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import asdict
+
+import numpy as np
+import torch
+import torch.nn.functional as F_
+
+import data as D
+from model import ModelConfig, WorldModel
+from sigreg import SIGReg
+
+K, F = D.K, D.F
+
+
+# -----------------------------------------------------------------------------------------
+# The losses. Shapes: z (B, T, h, w, d) latents of T consecutive frames, a (B, T-1, 3) actions.
+
+def sigreg_groups(z):
+    """(B, T, h, w, d) -> (T*h*w, B, d): every patch location and time step is its own group
+    of B samples (Eq. 11). LeWM's (B, T, 1, 1, d) gives one group per time step."""
+    B, T, h, w, d = z.shape
+    return z.permute(1, 2, 3, 0, 4).reshape(T * h * w, B, d)
+
+
+def single_step_loss(model, z, a, target):
+    """Eq. 12 prediction term: MSE(Pred(z_{t-K:t}, a_{t-K:t}), sg(z_{t-K+1:t+1})).
+    z: (B, K+2, ...) latents; target: the same latents (detached unless lewm); a: (B, K+1, 3)."""
+    z_hat = model.predict(z[:, :K + 1], a[:, :K + 1])          # (B, K+1, h, w, d)
+    return F_.mse_loss(z_hat, target[:, 1:K + 2]), z_hat
+
+
+def rollout_loss(model, z, a, target):
+    """Eq. 13 without SIGReg: (L_TF + L_2 + ... + L_F) / F, with
+      L_TF = ((K+1) L[0] + sum_{k=1}^{F-1} L[k]) / (K+F)                     (App. Eq. 18)
+      L[0] = MSE over the whole first window, L[k] = MSE on the window's last frame
+      L_k  = MSE(zhat^AR_{t+k}, sg(z_{t+k})), k = 2..F, from ONE autoregressive rollout whose
+             context is detached before every predictor call after the first (Eqs. 19-21).
+    z: (B, K+1+F, h, w, d); a: (B, K+F, 3). Returns (loss, dict of terms)."""
+    B, T = z.shape[:2]
+    assert T == K + 1 + F, f"rollout loss needs K+1+F = {K + 1 + F} frames, got {T}"
+    # Teacher forcing: the F windows z_{t+k-K : t+k}, k = 0..F-1, stacked into one batch.
+    win = torch.stack([z[:, k:k + K + 1] for k in range(F)], 1)            # (B, F, K+1, h, w, d)
+    act = torch.stack([a[:, k:k + K + 1] for k in range(F)], 1)            # (B, F, K+1, 3)
+    out = model.predict(win.flatten(0, 1), act.flatten(0, 1))             # (B*F, K+1, h, w, d)
+    out = out.unflatten(0, (B, F))                                         # (B, F, K+1, h, w, d)
+    L = [F_.mse_loss(out[:, 0], target[:, 1:K + 2])]                       # L[0]: whole window
+    L += [F_.mse_loss(out[:, k, -1], target[:, K + 1 + k]) for k in range(1, F)]   # L[k]: last frame
+    l_tf = ((K + 1) * L[0] + sum(L[1:])) / (K + F)                          # Eq. 18
+    # Autoregressive rollout from z_{t-K:t}, reusing the teacher-forced first prediction.
+    z_ar = model.rollout(z[:, :K + 1], a[:, :K], a[:, K:K + F], tbptt=True, first_pred=out[:, 0, -1])
+    L_ar = [F_.mse_loss(z_ar[:, k - 1], target[:, K + k]) for k in range(2, F + 1)]  # Eq. 21
+    loss = (l_tf + sum(L_ar)) / F                                           # Eq. 13 (prediction part)
+    terms = {"tf": l_tf.item(), **{f"ar{k}": L_ar[k - 2].item() for k in (2, F)}}
+    return loss, terms
+
+
+def compute_loss(model, batch, cfg, sigreg, step_gen):
+    """All variants' objectives. batch: dict with 'x' (encoder features or frames) and 'a'."""
+    raw = model.module if hasattr(model, "module") else model
+    variant = raw.cfg.variant
+    if variant == "lewm":
+        z = raw.project(raw.encode(batch["x"]))          # trained end to end: no stop-gradient
+        target = z
+    elif variant == "ad-e2e-jepa":
+        z = raw.project(batch["x"])                      # frozen features -> learnable projector
+        target = z.detach()                              # sg(z) (Eq. 8)
+    else:                                                # jepa-wm, dino-wm: frozen dense patches
+        z = batch["x"]
+        target = z
+    if cfg["rollout"]:
+        pred, terms = rollout_loss(model, z, batch["a"], target)
+    else:
+        pred, _ = single_step_loss(model, z, batch["a"], target)
+        terms = {}
+    loss, terms["pred"] = pred, pred.item()
+    if variant in ("ad-e2e-jepa", "lewm") and cfg["sigreg_weight"] > 0:
+        # Eq. 11 over every frame of the window (t-K..t+1, or t-K..t+F with --rollout).
+        reg = sigreg(sigreg_groups(z), generator=step_gen)
+        loss = loss + cfg["sigreg_weight"] * reg
+        terms["sigreg"] = reg.item()
+    terms["loss"] = loss.item()
+    return loss, terms
+
+
+def lr_at(step, cfg):
+    """Linear warm-up, then cosine decay to 10 % of the peak."""
+    if step < cfg["warmup_steps"]:
+        return cfg["lr"] * (step + 1) / cfg["warmup_steps"]
+    p = (step - cfg["warmup_steps"]) / max(1, cfg["max_steps"] - cfg["warmup_steps"])
+    return cfg["lr"] * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(p, 1.0))))
+
+
+@torch.no_grad()
+def encode_frames(model, frames, device, chunk=256):
+    """Frozen-encoder features of every frame, computed once: (n, Hp, Wp, D) float32 on CPU."""
+    out = []
+    for i in range(0, len(frames), chunk):
+        x = torch.from_numpy(frames[i:i + chunk]).to(device).permute(0, 3, 1, 2)   # (n, 3, H, W) uint8
+        out.append(model.encode(x[:, None]).squeeze(1).float().cpu())             # (n, Hp, Wp, D)
+    return torch.cat(out)
+
+
+def make_batch(ds, feats, idx, T, device, variant):
+    """Windows idx (B,) -> {'x': (B, T, ...) features or frames, 'a': (B, T-1, 3) actions}."""
+    fr = ds.win[idx, :T]                                                    # (B, T) frame indices
+    if variant == "lewm":
+        x = torch.from_numpy(ds.frames[fr]).permute(0, 1, 4, 2, 3)          # (B, T, 3, H, W) uint8
+    else:
+        x = feats[torch.from_numpy(fr)]                                     # (B, T, Hp, Wp, D)
+    a = torch.from_numpy(ds.actions[idx, :T - 1]).float()                   # (B, T-1, 3)
+    return {"x": x.to(device), "a": a.to(device)}
+
+
+@torch.no_grad()
+def latent_stats(model, ds, feats, device, variant, n=512):
+    """Collapse tracking: per-dimension std of the projected latents and their effective rank
+    exp(H(sigma / sum sigma)) over n validation frames."""
+    raw = model.module if hasattr(model, "module") else model
+    idx = np.linspace(0, len(ds) - 1, min(n, len(ds))).astype(int)
+    b = make_batch(ds, feats, idx, 1, device, variant)
+    z = raw.project(raw.encode(b["x"])) if variant == "lewm" else (raw.project(b["x"]) if variant == "ad-e2e-jepa" else b["x"])
+    z = z.flatten(0, -2).float()                                            # (n * tokens, d)
+    sv = torch.linalg.svdvals(z - z.mean(0))
+    p = sv / sv.sum()
+    return {"z_std": z.std(0).mean().item(), "z_std_min": z.std(0).min().item(),
+            "eff_rank": torch.exp(-(p * torch.log(p + 1e-12)).sum()).item(), "dim": z.shape[1]}
+
+
+def save_atomic(obj, path):
+    tmp = path + ".tmp"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)                  # atomic on POSIX: a crash never leaves half a file
+
+
+def plot_curves(history, path):
+    """Training curves as a PNG with PIL alone (log-scale losses against step)."""
+    from PIL import Image, ImageDraw
+    W, H, pad = 720, 360, 40
+    im = Image.new("RGB", (W, H), "white")
+    d = ImageDraw.Draw(im)
+    keys = [k for k in ("loss", "pred", "sigreg", "tf", "ar8", "val_loss") if any(k in h for h in history)]
+    colors = ["black", "blue", "green", "orange", "red", "purple"]
+    pts = {k: [(h["step"], h[k]) for h in history if k in h and h[k] > 0] for k in keys}
+    allv = [v for k in pts for _, v in pts[k]]
+    if not allv:
+        return
+    lo, hi = math.log10(min(allv)), math.log10(max(allv)) + 1e-9
+    smax = max(h["step"] for h in history) or 1
+    for k, c in zip(keys, colors):
+        xy = [(pad + (W - 2 * pad) * s / smax, H - pad - (H - 2 * pad) * (math.log10(v) - lo) / (hi - lo + 1e-9))
+              for s, v in pts[k]]
+        if len(xy) > 1:
+            d.line(xy, fill=c, width=2)
+        d.text((W - pad - 90, pad + 14 * keys.index(k)), k, fill=c)
+    d.rectangle([pad, pad, W - pad, H - pad], outline="gray")
+    d.text((pad, H - pad + 8), f"step 0 .. {smax}   (log10 loss {lo:.2f} .. {hi:.2f})", fill="black")
+    im.save(path)
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description="Train an AD-E2E-JEPA world model (or a baseline) on the toy world.")
+    ap.add_argument("--model", default="ad-e2e-jepa", help="ad-e2e-jepa | jepa-wm | dino-wm | lewm")
+    ap.add_argument("--rollout", action="store_true", help="Eq. 13: teacher forcing over F windows + rollout losses")
+    ap.add_argument("--no-sigreg", action="store_true", help="ablation: lambda = 0")
+    ap.add_argument("--sigreg-weight", type=float, default=0.09, help="lambda of Eq. 12 (paper: 0.09)")
+    ap.add_argument("--data", default="data/toy", help="dataset folder (built automatically if missing)")
+    ap.add_argument("--tiny-data", action="store_true", help="build/use the tiny dataset (tests)")
+    ap.add_argument("--out", default="out", help="runs folder; the run goes to OUT/<run name>")
+    ap.add_argument("--run", default=None, help="run name (default: derived from the model and flags)")
+    ap.add_argument("--max-steps", type=int, default=None, help="optimizer steps (default 3000, rollout 1500)")
+    ap.add_argument("--batch-size", type=int, default=64, help="global batch (split across DDP ranks)")
+    ap.add_argument("--lr", type=float, default=None, help="peak LR (default 1e-3 * sqrt(batch/64))")
+    ap.add_argument("--warmup-steps", type=int, default=100)
+    ap.add_argument("--weight-decay", type=float, default=0.05)
+    ap.add_argument("--grad-clip", type=float, default=1.0)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--eval-interval", type=int, default=250, help="steps between validation + checkpoint")
+    ap.add_argument("--log-interval", type=int, default=50)
+    ap.add_argument("--resume", action="store_true", help="continue OUT/<run>/ckpt.pt")
+    ap.add_argument("--device", default="auto", help="auto | cpu | cuda | mps")
+    ap.add_argument("--compile", action="store_true", help="torch.compile the model")
+    ap.add_argument("--pred-depth", type=int, default=None, help="predictor depth (default from model.py)")
+    ap.add_argument("--pred-dim", type=int, default=None, help="predictor width (default from model.py)")
+    ap.add_argument("--adaln-init", default=None, help="zero | small (modulation layer init)")
+    args = ap.parse_args(argv)
+    return args
+
+
+# -----------------------------------------------------------------------------------------
+if __name__ == "__main__":
+    args = parse_args()
+    t_start = time.time()
+    # --- distributed setup (nanoGPT style: torchrun sets RANK / WORLD_SIZE / LOCAL_RANK) ----
+    ddp = int(os.environ.get("RANK", -1)) != -1
+    if args.device == "auto":
+        device = "cuda" if torch.cuda.is_available() else ("mps" if torch.backends.mps.is_available() else "cpu")
+    else:
+        device = args.device
+    if ddp:
+        import torch.distributed as dist
+        from torch.nn.parallel import DistributedDataParallel as DDP
+        dist.init_process_group(backend="nccl" if device.startswith("cuda") else "gloo")
+        rank, world = dist.get_rank(), dist.get_world_size()
+        if device.startswith("cuda"):
+            device = f"cuda:{int(os.environ['LOCAL_RANK'])}"
+            torch.cuda.set_device(device)
+    else:
+        rank, world = 0, 1
+    master = rank == 0
+    print0 = lambda *a, **k: print(*a, **k, flush=True) if master else None
+    if args.model not in ("ad-e2e-jepa", "jepa-wm", "dino-wm", "lewm"):
+        sys.exit(f"error: unknown --model {args.model!r}: choose ad-e2e-jepa, jepa-wm, dino-wm or lewm")
+    if args.no_sigreg and args.model in ("jepa-wm", "dino-wm"):
+        sys.exit(f"error: --no-sigreg conflicts with --model {args.model}, which has no SIGReg term to drop")
+    if args.batch_size % world:
+        sys.exit(f"error: --batch-size {args.batch_size} is not divisible by the {world} processes")
+    cfg = dict(model=args.model, rollout=args.rollout, sigreg_weight=0.0 if args.no_sigreg else args.sigreg_weight,
+               batch_size=args.batch_size, max_steps=args.max_steps or (1500 if args.rollout else 3000),
+               lr=args.lr or 1e-3 * math.sqrt(args.batch_size / 64), warmup_steps=args.warmup_steps,
+               weight_decay=args.weight_decay, grad_clip=args.grad_clip, seed=args.seed)
+    run = args.run or (args.model + ("-rollout" if args.rollout else "") + ("-nosigreg" if args.no_sigreg else ""))
+    run_dir = os.path.join(args.out, run)
+    ckpt_path = os.path.join(run_dir, "ckpt.pt")
+    torch.manual_seed(args.seed + rank)
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+
+    # --- data ------------------------------------------------------------------------------
+    # The default folders are built (or rebuilt when the generator's settings changed); a
+    # dataset given with --data is used as it is (it may come from another generator).
+    dcfg = D.DataConfig.tiny() if args.tiny_data else D.DataConfig()
+    if args.tiny_data and args.data == "data/toy":
+        args.data = "data/tiny"
+    try:
+        if master and (args.data in ("data/toy", "data/tiny") or not os.path.exists(args.data)):
+            D.load_or_build(args.data, dcfg)
+        if ddp:
+            dist.barrier()                      # other ranks wait for rank 0 to build the data
+        train_ds, val_ds = D.Dataset(args.data, "train"), D.Dataset(args.data, "val")
+    except D.DataError as e:
+        sys.exit(f"error: {e}")
+    data_hash = train_ds.meta["settings_hash"]
+    T = K + 1 + F if args.rollout else K + 2                # frames per training window
+    print0(f"data {args.data} ({data_hash}): {len(train_ds)} train / {len(val_ds)} val windows, {T} frames each")
+
+    # --- model -----------------------------------------------------------------------------
+    H_img, W_img = train_ds.frames.shape[1:3]
+    mcfg = ModelConfig(variant=args.model, img_h=H_img, img_w=W_img)
+    for k, v in (("pred_depth", args.pred_depth), ("pred_dim", args.pred_dim), ("adaln_init", args.adaln_init)):
+        if v is not None:
+            setattr(mcfg, k, v)
+    start_step, history, ckpt = 0, [], None
+    if args.resume:
+        if not os.path.exists(ckpt_path):
+            sys.exit(f"error: --resume but no checkpoint at {ckpt_path}: drop --resume or pass the right --run/--out")
+        ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        for k in ("model", "rollout", "sigreg_weight", "batch_size", "max_steps", "lr", "seed"):
+            if ckpt["config"][k] != cfg[k]:
+                sys.exit(f"error: --resume with {k}={cfg[k]!r} but the checkpoint was made with {k}="
+                         f"{ckpt['config'][k]!r}: use the same flags, or a new --run")
+        if ckpt["data_hash"] != data_hash:
+            sys.exit(f"error: checkpoint was trained on data {ckpt['data_hash']}, {args.data} is {data_hash}")
+        mcfg = ModelConfig(**ckpt["model_config"])
+    model = WorldModel(mcfg).to(device)
+    # Actions are normalized by training-set statistics that travel with the checkpoint.
+    acts = torch.from_numpy(train_ds.actions.reshape(-1, 3)).float()
+    model.action_mean.copy_(acts.mean(0)); model.action_std.copy_(acts.std(0) + 1e-6)
+    params = [p for p in model.parameters() if p.requires_grad]
+    decay = [p for p in params if p.dim() >= 2]
+    no_decay = [p for p in params if p.dim() < 2]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg["weight_decay"]},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg["lr"], betas=(0.9, 0.95))
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        start_step, history = ckpt["step"], ckpt["history"]
+        print0(f"resumed {ckpt_path} at step {start_step}")
+    raw_model = model
+    if args.compile:
+        model = torch.compile(model)
+    if ddp:
+        model = DDP(model, device_ids=[int(os.environ["LOCAL_RANK"])] if device.startswith("cuda") else None)
+    sigreg = SIGReg().to(device)
+    n_train = sum(p.numel() for p in params)
+    print0(f"model {args.model}: {n_train / 1e6:.2f}M trainable parameters, device {device}, {world} process(es)")
+
+    # --- the frozen encoder's features, computed once (it never changes) --------------------
+    feats = {}
+    if args.model != "lewm":
+        t0 = time.time()
+        feats = {"train": encode_frames(raw_model, train_ds.frames, device),
+                 "val": encode_frames(raw_model, val_ds.frames, device)}
+        print0(f"encoded {len(train_ds.frames) + len(val_ds.frames)} frames with the frozen encoder in {time.time() - t0:.1f}s")
+    train_feats, val_feats = feats.get("train"), feats.get("val")
+    autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.startswith("cuda") else torch.autocast("cpu", enabled=False)
+
+    # --- training loop ---------------------------------------------------------------------
+    os.makedirs(run_dir, exist_ok=True) if master else None
+    local_bs = cfg["batch_size"] // world
+    val_gen = np.random.default_rng(12345)
+    val_idx = [val_gen.integers(0, len(val_ds), size=cfg["batch_size"]) for _ in range(4)]
+
+    def evaluate():
+        model.eval()
+        with torch.no_grad(), autocast:
+            losses = [compute_loss(model, make_batch(val_ds, val_feats, vi, T, device, args.model), cfg, sigreg,
+                                   torch.Generator(device=device).manual_seed(7))[1]["loss"] for vi in val_idx]
+        model.train()
+        return float(np.mean(losses))
+
+    def checkpoint(step):
+        save_atomic({"model": raw_model.state_dict(), "optimizer": opt.state_dict(), "step": step,
+                     "config": cfg, "model_config": asdict(mcfg), "history": history, "data": args.data,
+                     "data_hash": data_hash, "args": vars(args), "torch_rng": torch.get_rng_state()}, ckpt_path)
+
+    model.train()
+    t_last, last_good = time.time(), start_step
+    for step in range(start_step, cfg["max_steps"]):
+        # Every step's randomness (batch, SIGReg directions) comes from generators seeded by
+        # (seed, step): resuming reproduces an uninterrupted run exactly, and every DDP rank
+        # draws the same global batch and directions (each rank then takes its slice).
+        g = np.random.default_rng([cfg["seed"], step])
+        idx = g.integers(0, len(train_ds), size=cfg["batch_size"])[rank * local_bs:(rank + 1) * local_bs]
+        batch = make_batch(train_ds, train_feats, idx, T, device, args.model)
+        step_gen = torch.Generator(device=device).manual_seed(cfg["seed"] * 1_000_003 + step)
+        lr = lr_at(step, cfg)
+        for group in opt.param_groups:
+            group["lr"] = lr
+        with autocast:
+            loss, terms = compute_loss(model, batch, cfg, sigreg, step_gen)
+        if not torch.isfinite(loss):
+            bad = [k for k, v in terms.items() if not math.isfinite(v)]
+            sys.exit(f"error: non-finite loss at step {step} (terms {bad}); the last good checkpoint "
+                     f"{ckpt_path} (step {last_good}) is kept. Lower --lr or raise --warmup-steps.")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg["grad_clip"] > 0:
+            torch.nn.utils.clip_grad_norm_(params, cfg["grad_clip"])
+        opt.step()
+        rec = {"step": step + 1, "lr": lr, **terms}
+        if (step + 1) % args.log_interval == 0 or step == start_step:
+            dt = (time.time() - t_last) / (args.log_interval if step > start_step else 1)
+            t_last = time.time()
+            print0(f"step {step + 1:5d} | " + " ".join(f"{k} {v:.4f}" for k, v in terms.items()) +
+                   f" | lr {lr:.2e} | {dt * 1e3:.0f} ms/step {cfg['batch_size'] / dt:.0f} samples/s")
+        if (step + 1) % args.eval_interval == 0 or step + 1 == cfg["max_steps"]:
+            rec["val_loss"] = evaluate()
+            rec.update(latent_stats(model, val_ds, val_feats, device, args.model))
+            print0(f"  val loss {rec['val_loss']:.4f} | latent std {rec['z_std']:.3f} (min {rec['z_std_min']:.3f}) "
+                   f"| effective rank {rec['eff_rank']:.1f} / {rec['dim']}")
+        history.append(rec)
+        if master and ((step + 1) % args.eval_interval == 0 or step + 1 == cfg["max_steps"]):
+            checkpoint(step + 1)
+            last_good = step + 1
+    if master:
+        plot_curves(history, os.path.join(run_dir, "curves.png"))
+        final = {k: v for k, v in history[-1].items()}
+        final["wall_s"] = round(time.time() - t_start, 1)
+        with open(os.path.join(run_dir, "train.json"), "w") as fh:
+            json.dump({"final": final, "config": cfg, "model_config": asdict(mcfg)}, fh, indent=1)
+        print0(f"done in {time.time() - t_start:.0f}s: {ckpt_path}, curves {run_dir}/curves.png")
+    if ddp:
+        dist.destroy_process_group()
