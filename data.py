@@ -100,6 +100,10 @@ class DataConfig:
     test_maps: int = 6
     test_logs_per_map: int = 1
     vocab_size: int = 8192
+    # Fraction of training windows that also get a COUNTERFACTUAL future: the same history,
+    # then 8 frames rendered along another window's 4-s trajectory (agents and lights as
+    # logged). Off by default: the paper trains on logs only. See README "Counterfactuals".
+    counterfactual: float = 0.0
     world: WorldConfig = field(default_factory=WorldConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
 
@@ -838,8 +842,38 @@ def _build_map_job(args):
             Image.fromarray(img).save(os.path.join(d, f"{f:04d}.png"), optimize=False)
         log["map_seed"] = np.int64(map_seed)
         _save_npz(os.path.join(root, split, name, "log.npz"), log)
+        if split == "train" and cfg.counterfactual > 0:
+            rng = np.random.default_rng([map_seed, k, 99])
+            _save_npz(os.path.join(root, split, name, "cf.npz"),
+                      render_counterfactuals(world, log, cfg.counterfactual, rng, os.path.join(root, split, name)))
         names.append(name)
     return split, names
+
+
+def render_counterfactuals(world, log, frac, rng, log_dir):
+    """Counterfactual futures for a fraction of a log's windows: keep the history, replace
+    the 4-s future by the trajectory of another window of the log (mirrored left/right half of
+    the time), rendered from the poses it would reach (others do not react: as logged).
+    Writes cf_frames/JJJJ_K.png; returns {cf_start (n,) current 2 Hz frame, cf_poses (n, F, 3)}."""
+    ego2 = log["ego"][::STEP]
+    n_win = len(ego2) - WINDOW + 1
+    starts = np.sort(rng.choice(n_win, size=int(round(frac * n_win)), replace=False))
+    d = os.path.join(log_dir, "cf_frames")
+    os.makedirs(d)
+    poses = []
+    for j, s0 in enumerate(starts):
+        cur = s0 + K
+        donor = rng.integers(n_win) + K
+        P = relative(ego2[donor][None], ego2[donor + 1:donor + 1 + F])       # (F, 3) in the donor's frame
+        if rng.random() < 0.5:
+            P = P * np.array([1.0, -1.0, -1.0])                               # mirror: left <-> right
+        pw = compose(np.broadcast_to(ego2[cur], P.shape), P)                 # world poses to render
+        for k_, p in enumerate(pw):
+            i = (cur + 1 + k_) * STEP
+            img = world.render(p, log["agents"][i], log["agent_colors"], log["lights"][i])
+            Image.fromarray(img).save(os.path.join(d, f"{j:04d}_{k_}.png"), optimize=False)
+        poses.append(P)
+    return dict(cf_start=starts + K, cf_poses=np.array(poses).reshape(-1, F, 3))
 
 
 def _save_npz(path, arrays):
@@ -962,6 +996,7 @@ class Dataset:
         self.root, self.split = root, split
         self.cfg = _cfg_from_dict(self.meta["config"])
         self.logs, frames, win, poses, command, log_id, t10, prev = [], [], [], [], [], [], [], []
+        cf_win, cf_poses, cf_frames_files = [], [], []
         n_frames = 0
         for li, name in enumerate(self.meta["logs"][split]):
             d = os.path.join(root, split, name)
@@ -988,11 +1023,33 @@ class Dataset:
                 command.append(log["command"][cur * STEP]); log_id.append(li); t10.append(cur * STEP)
                 prev.append(len(win) - 2 if s0 > 0 else -1)
             n_frames += T2
+            cf_path = os.path.join(d, "cf.npz")
+            if os.path.exists(cf_path):                 # counterfactual windows (train only)
+                with np.load(cf_path) as z:
+                    cf = {k: z[k] for k in z.files}
+                for j, (cur, P) in enumerate(zip(cf["cf_start"], cf["cf_poses"])):
+                    hist = relative(ego2[cur][None], ego2[cur - K:cur + 1])              # (K+1, 3)
+                    cf_win.append(np.concatenate([n_frames - T2 + np.arange(cur - K, cur + 1),
+                                                  -(len(cf_frames_files) + 1 + np.arange(F))]))
+                    cf_poses.append(np.concatenate([hist, P]))
+                    cf_frames_files += [os.path.join(d, "cf_frames", f"{j:04d}_{k}.png") for k in range(F)]
         if not win:
             raise DataError(f"split {split!r} at {root} has no scenes: logs must be at least {WINDOW} frames long")
-        self.frames = np.concatenate(frames) if load_frames else None
         self.win, self.poses = np.array(win), np.array(poses)
         self.actions = actions_from_poses(self.poses)                             # (S, 11, 3), Eq. 3
+        # Counterfactual windows: cf_win indexes self.frames too (their futures are appended
+        # after the logged frames); train.py mixes them in with --counterfactual.
+        if cf_win:
+            cw = np.array(cf_win)
+            cw[cw < 0] = n_frames - cw[cw < 0] - 1                                 # -(j+1) -> n_frames + j
+            self.cf_win, self.cf_poses = cw, np.array(cf_poses)
+            self.cf_actions = actions_from_poses(self.cf_poses)
+            if load_frames:
+                frames.append(np.stack([np.asarray(Image.open(f).convert("RGB")) for f in cf_frames_files]))
+        else:
+            self.cf_win = np.zeros((0, WINDOW), int)
+            self.cf_poses = self.cf_actions = np.zeros((0, WINDOW, 3))
+        self.frames = np.concatenate(frames) if load_frames else None
         self.command, self.log_id = np.array(command), np.array(log_id)
         self.t10, self.prev = np.array(t10), np.array(prev)
         self._maps, self._worlds = {}, {}
@@ -1221,6 +1278,8 @@ def main(argv=None):
     ap.add_argument("--height", type=int, default=None, help="camera image height (default 64)")
     ap.add_argument("--width", type=int, default=None, help="camera image width (default 128)")
     ap.add_argument("--vocab-size", type=int, default=None, help="k-means anchors (default 8192; tiny: 64)")
+    ap.add_argument("--counterfactual", type=float, default=None,
+                    help="fraction of training windows that also get a counterfactual future (default 0)")
     args = ap.parse_args(argv)
     cfg = DataConfig.tiny(args.seed) if args.tiny else DataConfig(seed=args.seed)
     default_out = args.out == "data/toy"
@@ -1230,6 +1289,10 @@ def main(argv=None):
         cfg.camera = CameraConfig(height=args.height or cfg.camera.height, width=args.width or cfg.camera.width)
     if args.vocab_size is not None:
         cfg.vocab_size = args.vocab_size
+    if args.counterfactual is not None:
+        if not 0.0 <= args.counterfactual <= 1.0:
+            sys.exit(f"error: --counterfactual {args.counterfactual} must be a fraction in [0, 1]")
+        cfg.counterfactual = args.counterfactual
     try:
         out = build_dataset(args.out, cfg, workers=args.workers, force=args.force, make_parents=default_out)
         if args.show:

@@ -3,8 +3,8 @@
 The toy world knows its map, lanes, agents and lights exactly, so a plan can be scored the way
 NAVSIM v2 scores one on real logs: four multiplicative safety sub-metrics (NC, DAC, DDC, TLC)
 times a weighted average of driving-quality sub-metrics (EP, TTC, LK, HC, EC). This file holds
-the geometry, every sub-metric, the human filter, EPDMS (Eq. 22) and EPDMS† (Eq. 23), the
-final-pose errors (FDE, Δx, Δy, Δθ; Appendix "Metrics") and the hit rate (Eq. 24).
+the geometry, every sub-metric, the human filter, EPDMS (Eq. 25) and EPDMS† (Eq. 26), the
+final-pose errors (FDE, Δx, Δy, Δθ; Appendix "Metrics") and the hit rate (Eqs. 27-28).
 
     from metrics import ScoringScene, score_scene, aggregate
     m = score_scene(plan, scene, prev_plan, prev_scene)  # plan: (8, 3) poses in the ego frame
@@ -527,9 +527,9 @@ def epdms_scores(m):
     """(EPDMS, EPDMS†) of one scene's sub-metrics, b = 1 iff m['ec'] is not None."""
     b = 0.0 if m["ec"] is None else 1.0
     ec = 0.0 if m["ec"] is None else m["ec"]
-    # Eq. 23: EPDMS† = (5 EP + 5 TTC + 2 LK + 2 HC + 2 b EC) / (14 + 2 b)
+    # Eq. 26: EPDMS† = (5 EP + 5 TTC + 2 LK + 2 HC + 2 b EC) / (14 + 2 b)
     dagger = (5 * m["ep"] + 5 * m["ttc"] + 2 * m["lk"] + 2 * m["hc"] + 2 * b * ec) / (14 + 2 * b)
-    # Eq. 22: EPDMS = NC · DAC · DDC · TLC · EPDMS†
+    # Eq. 25: EPDMS = NC · DAC · DDC · TLC · EPDMS†
     return m["nc"] * m["dac"] * m["ddc"] * m["tlc"] * dagger, dagger
 
 
@@ -579,7 +579,7 @@ def displacement_errors(plan, gt):
 
 
 def hit_rate(costs, gt_index, ks=(1, 5)):
-    """Eq. 24, in percent: HitRate@k = (1/Q) Σ_n 1[rank(C_n^gt) ≤ k]. costs (Q, N+1) holds the
+    """Eq. 28, in percent: HitRate@k = (1/Q) Σ_n 1[rank(C_n^gt) ≤ k]. costs (Q, N+1) holds the
     planning costs of N vocabulary candidates plus the ground truth at column gt_index (an int or
     (Q,) ints). rank = 1 + the number of OTHER candidates costing ≤ the ground truth: ties count
     against it, so the GT hits @k only if it is strictly cheaper than all but k − 1 others."""

@@ -135,13 +135,28 @@ def apply_rope(x, cos, sin):
     kept and <R_p q, R_p' k> depends on p' - p only. (The public JEPA-WM code pairs the sin/cos
     halves inconsistently, which is neither; see REFERENCE.md.)
     """
-    half = cos.shape[-1]
-    n_rot = 6 * half  # 3 slices of width s = 2 * half
-    cos, sin = cos.to(x.dtype), sin.to(x.dtype)
-    xr = x[..., :n_rot].unflatten(-1, (3, 2, half))  # (..., L, 3 axes, 2 halves, s/2)
-    x1, x2 = xr[..., 0, :], xr[..., 1, :]  # (..., L, 3, s/2) each
-    rotated = torch.stack([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-2)  # (..., L, 3, 2, s/2)
-    return torch.cat([rotated.flatten(-3), x[..., n_rot:]], dim=-1)  # (..., L, head_dim)
+    return rotate(x, *rope_tables(cos, sin, x.shape[-1]))
+
+
+def rotate(x, C, S, perm):
+    """rope(x) = x * C + x[..., perm] * S with the precomputed tables of rope_tables."""
+    return x * C.to(x.dtype) + x[..., perm] * S.to(x.dtype)
+
+
+def rope_tables(cos, sin, head_dim):
+    """Full-width tables so that rope(x) = x * C + x[..., perm] * S (one gather, no stacks):
+    C (L, head_dim) holds cos on both dims of a pair (1 on unrotated dims), S holds -sin on the
+    first and +sin on the second dim of a pair (0 on unrotated dims), perm swaps the pair."""
+    L, _, half = cos.shape
+    n_rot = 6 * half
+    C = torch.ones(L, head_dim, dtype=cos.dtype, device=cos.device)
+    S = torch.zeros(L, head_dim, dtype=cos.dtype, device=cos.device)
+    C[:, :n_rot] = torch.stack([cos, cos], dim=-2).flatten(-3)            # (L, 3, 2, s/2) -> (L, 6*half)
+    S[:, :n_rot] = torch.stack([-sin, sin], dim=-2).flatten(-3)
+    perm = torch.arange(head_dim, device=cos.device)
+    p = perm[:n_rot].view(3, 2, half).flip(1).reshape(-1)                 # swap the two halves of each slice
+    perm = torch.cat([p, perm[n_rot:]])
+    return C, S, perm
 
 
 # -----------------------------------------------------------------------------
@@ -158,7 +173,7 @@ class Attention(nn.Module):
         B, L, D = x.shape  # batch, tokens, width
         q, k, v = self.qkv(x).view(B, L, 3, self.heads, D // self.heads).permute(2, 0, 3, 1, 4)  # each (B, heads, L, hd)
         if rope is not None:
-            q, k = apply_rope(q, *rope), apply_rope(k, *rope)
+            q, k = rotate(q, *rope), rotate(k, *rope)  # rope = (C, S, perm) tables
         x = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, heads, L, hd)
         return self.proj(x.transpose(1, 2).reshape(B, L, D))  # (B, L, D)
 
@@ -238,11 +253,17 @@ class AdaLNBlock(nn.Module):
 
     def forward(self, x, c, mask, rope):
         """x (B, T*n, P) tokens, frame-major; c (B, T, P) one action embedding per frame."""
-        n = x.shape[1] // c.shape[1]  # tokens per frame = h*w (NOT grid**2: the toy's grid is 2x4)
-        mod = self.adaLN_modulation(c).repeat_interleave(n, dim=1)  # (B, T*n, 6P): frame j's row on each of its tokens
-        shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = mod.chunk(6, dim=-1)  # each (B, T*n, P)
-        x = x + gate_msa * self.attn(modulate(self.norm1(x), shift_msa, scale_msa), mask, rope)
-        return x + gate_mlp * self.mlp(modulate(self.norm2(x), shift_mlp, scale_mlp))
+        B, L, P = x.shape
+        T = c.shape[1]
+        n = L // T  # tokens per frame = h*w (NOT grid**2: the toy's grid is 2x4)
+        # Frame j's modulation row is broadcast over its n tokens: view x as (B, T, n, P) and the
+        # modulation as (B, T, 1, 6P), so no copy is made.
+        mod = self.adaLN_modulation(c)[:, :, None]  # (B, T, 1, 6P)
+        shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = mod.chunk(6, dim=-1)  # each (B, T, 1, P)
+        h = modulate(self.norm1(x).view(B, T, n, P), shift_msa, scale_msa).view(B, L, P)
+        x = x + (gate_msa * self.attn(h, mask, rope).view(B, T, n, P)).view(B, L, P)
+        h = modulate(self.norm2(x).view(B, T, n, P), shift_mlp, scale_mlp).view(B, L, P)
+        return x + (gate_mlp * self.mlp(h).view(B, T, n, P)).view(B, L, P)
 
 
 class AdaLNPredictor(nn.Module):
@@ -262,8 +283,10 @@ class AdaLNPredictor(nn.Module):
         # Tables for the longest window; a T-frame window uses the first T*h*w rows (frame-major order).
         t, r, col = torch.meshgrid(torch.arange(cfg.frames), torch.arange(h), torch.arange(w), indexing="ij")
         cos, sin = rope_angles(torch.stack([t, r, col], dim=-1).view(-1, 3), P // cfg.pred_heads)  # (frames*h*w, 3, s/2)
-        self.register_buffer("rope_cos", cos, persistent=False)
-        self.register_buffer("rope_sin", sin, persistent=False)
+        C, S, perm = rope_tables(cos, sin, P // cfg.pred_heads)  # (frames*h*w, head_dim) x2, (head_dim,)
+        self.register_buffer("rope_C", C, persistent=False)
+        self.register_buffer("rope_S", S, persistent=False)
+        self.register_buffer("rope_perm", perm, persistent=False)
         self.register_buffer("mask", frame_causal_mask(cfg.frames, h * w), persistent=False)
 
     def forward(self, z, a):
@@ -271,7 +294,7 @@ class AdaLNPredictor(nn.Module):
         L = T * h * w
         x = self.in_proj(z.reshape(B, L, d))  # (B, L, P)
         c = self.action_embed(a)  # (B, T, P): E_a(a_j), one conditioning vector per frame
-        rope, mask = (self.rope_cos[:L], self.rope_sin[:L]), self.mask[:L, :L]
+        rope, mask = (self.rope_C[:L], self.rope_S[:L], self.rope_perm), self.mask[:L, :L]
         for block in self.blocks:
             x = block(x, c, mask, rope)
         return self.out_proj(self.norm(x)).view(B, T, h, w, d)  # (B, T, h, w, d)

@@ -9,9 +9,9 @@ For every test scene, with no driving policy at all:
   2. take N candidates from the trajectory vocabulary (sorted by angle, evenly subsampled)
      and turn each candidate's poses into actions (Eq. 3);
   3. roll the world model out F steps for all candidates in one batch (sliding K+1 window);
-  4. cost C^i = || z_{t+F} - zhat^i_{t+F} ||^2 (Eq. 14); pick the argmin (Eq. 15).
+  4. cost C^i = || z_{t+F} - zhat^i_{t+F} ||^2 (Eq. 13); pick the argmin (Eq. 14).
 Then score the pick with metrics.py (EPDMS and sub-metrics), the final-pose errors, the hit
-rate of the ground truth among the candidates (Eq. 24) and the planning time. Reference rows
+rate of the ground truth among the candidates (Eqs. 27-28) and the planning time. Reference rows
 place the model: a perfect world model (the toy renders the true view at each candidate's final
 pose: the upper bound of ANY world model in this latent space), the pose oracle (the best the
 vocabulary allows), constant velocity and a random candidate.
@@ -58,7 +58,7 @@ def candidate_actions(poses):
 
 @torch.no_grad()
 def plan_costs(model, frames, a_hist, cand_poses, batch=1024):
-    """Eq. 14 for every candidate of one scene.
+    """Eq. 13 for every candidate of one scene.
     frames: (K+2, H, W, 3) uint8 -- the K+1 context frames then the goal frame I_{t+F}
     a_hist: (K, 3) logged actions a_{t-K..t-1}; cand_poses: (N, F, 3). Returns costs (N,)."""
     dev = model.action_mean.device
@@ -71,7 +71,7 @@ def plan_costs(model, frames, a_hist, cand_poses, batch=1024):
     for i in range(0, len(acts), batch):
         z_hat = model.rollout(z_ctx, a_ctx, acts[i:i + batch])              # (n, F, h, w, d)
         diff = z_hat[:, -1] - z_goal                                         # zhat^i_{t+F} - z_{t+F}
-        costs.append(diff.flatten(1).pow(2).sum(1))                          # Eq. 14
+        costs.append(diff.flatten(1).pow(2).sum(1))                          # Eq. 13
     return torch.cat(costs).float().cpu().numpy()
 
 
@@ -157,6 +157,7 @@ def parse_args(argv=None):
     ap.add_argument("--viz", type=int, default=0, help="write K Figure-4 style PNGs")
     ap.add_argument("--json", default=None, help="results path (default <run dir>/plan_vocab<N>_<split>.json)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the random-candidate baseline")
+    ap.add_argument("--dtype", default="bf16", choices=("bf16", "fp32"), help="rollout precision (autocast)")
     return ap.parse_args(argv)
 
 
@@ -180,6 +181,9 @@ if __name__ == "__main__":
               f"{ckpt['data']} ({ckpt['data_hash']})")
     scenes = np.arange(len(ds)) if args.scenes <= 0 else np.unique(np.linspace(0, len(ds) - 1, args.scenes).astype(int))
     variant = model.cfg.variant
+    # bf16 matmuls: 2.5x faster planning on this CPU (AMX) and on GPUs; --dtype fp32 to compare.
+    autocast = torch.autocast("cuda" if device.startswith("cuda") else "cpu", dtype=torch.bfloat16,
+                              enabled=args.dtype == "bf16")
     print(f"planning with {variant} ({ckpt_path}) on {len(scenes)} {args.split} scenes, {len(vocab)} candidates, {device}")
 
     # --- the world model plans ---------------------------------------------------------------
@@ -190,14 +194,15 @@ if __name__ == "__main__":
         frames = ds.frames[ds.win[i, [0, 1, 2, 3, K + F]]]                     # context + goal
         cand = np.concatenate([vocab, ds.poses[i, K + 1:][None]])             # + ground truth (hit rate)
         t0 = time.perf_counter()
-        costs = plan_costs(model, frames, ds.actions[i, :K], cand, args.batch)
-        sel = int(np.argmin(costs[:-1]))                                      # Eq. 15 over V_sampled
+        with autocast:
+            costs = plan_costs(model, frames, ds.actions[i, :K], cand, args.batch)
+        sel = int(np.argmin(costs[:-1]))                                      # Eq. 14 over V_sampled
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         if n >= 2:
             times.append(time.perf_counter() - t0)                            # median after warm-up
         picks[i] = vocab[sel]
-        ranks[i] = int((costs[:-1] <= costs[-1]).sum())                       # Eq. 24: ties count against
+        ranks[i] = int((costs[:-1] <= costs[-1]).sum())                       # Eq. 27: ties count against
         if i in viz_scenes:
             viz(ds, i, vocab, costs[:-1], vocab[sel], os.path.join(run_dir, f"plan_viz_{i}.png"))
         if (n + 1) % 100 == 0:
@@ -221,12 +226,13 @@ if __name__ == "__main__":
         pp, pr = {}, {}
         for i in ps:
             cand = np.concatenate([vocab, ds.poses[i, K + 1:][None]])
-            c = perfect_costs(model, ds, i, cand)
+            with autocast:
+                c = perfect_costs(model, ds, i, cand)
             pp[i], pr[i] = vocab[int(np.argmin(c[:-1]))], int((c[:-1] <= c[-1]).sum())
         base[f"perfect world model ({len(ps)} sc.)"] = summarize(ds, ps, pp, pr)
         base[f"learned model, same {len(ps)} sc."] = summarize(ds, ps, picks, ranks)
 
-    results.update(vocab=len(vocab), model=variant, ckpt=ckpt_path, split=args.split, device=device,
+    results.update(vocab=len(vocab), model=variant, ckpt=ckpt_path, split=args.split, device=device, dtype=args.dtype,
                    baselines=base)
     table([(variant + (" + rollout" if ckpt["config"]["rollout"] else ""), results)] + list(base.items()),
           f"zero-shot planning, {args.split} split, {len(vocab)} candidates ({device})")

@@ -39,6 +39,61 @@ def epps_pulley_weights(knots=17, t_max=3.0):
     return t.float(), w.float()
 
 
+class _TrigSums(torch.autograd.Function):
+    """sums[:, l, m, k] = sum_b (cos(t_k x_lbm), sin(t_k x_lbm)) for x (L, B, M), t (K,).
+
+    The one-line version, torch.stack([(x[..., None] * t).cos().sum(1), ....sin().sum(1)]),
+    materializes (L, B, M, K) tensors (178 MB at L=40, B=64, M=1024, K=17) and autograd keeps
+    them for backward: on a CPU that is 80 % of a training step. Here we loop over the K knots
+    and write the backward by hand, d/dx cos(t x) = -t sin(t x), d/dx sin(t x) = t cos(t x),
+    recomputing cos/sin instead of storing them. Same values and gradients
+    (tests/test_sigreg.py checks it against the one-liner), 5-10x faster on CPU.
+    """
+
+    @staticmethod
+    def forward(ctx, x, t):
+        ctx.save_for_backward(x, t)
+        L, B, M = x.shape
+        out = x.new_empty(2, L, M, len(t))
+        for k in range(len(t)):
+            tx = x * t[k]                                   # (L, B, M)
+            out[0, :, :, k] = tx.cos().sum(1)
+            out[1, :, :, k] = tx.sin().sum(1)
+        return out
+
+    @staticmethod
+    def backward(ctx, g):                                   # g (2, L, M, K)
+        x, t = ctx.saved_tensors
+        gx = torch.zeros_like(x)
+        for k in range(len(t)):
+            tx = x * t[k]
+            gx += t[k] * (g[1, :, None, :, k] * tx.cos() - g[0, :, None, :, k] * tx.sin())
+        return gx, None
+
+
+def trig_sums_reference(x, t):
+    """The readable (memory-hungry) version of _TrigSums, kept for the tests."""
+    tx = x.unsqueeze(-1) * t                                # (L, B, M, K)
+    return torch.stack([tx.cos().sum(dim=1), tx.sin().sum(dim=1)])
+
+
+class _AllReduceSum(torch.autograd.Function):
+    """y = sum over ranks of x, whose backward is again a sum over ranks of the incoming
+    gradients (every rank's loss depends on every rank's x)."""
+
+    @staticmethod
+    def forward(ctx, x):
+        y = x.clone()
+        dist.all_reduce(y)
+        return y
+
+    @staticmethod
+    def backward(ctx, g):
+        g = g.clone()
+        dist.all_reduce(g)
+        return g
+
+
 def _distributed():
     return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
 
@@ -103,10 +158,9 @@ class SIGReg(torch.nn.Module):
 
         # Projections x_{l,b,m} = <z_{l,b}, u^(m)>, then the arguments t_k * x.
         x = z @ directions  # (L, B, M)
-        tx = x.unsqueeze(-1) * t  # (L, B, M, K); memory ~ L*B*M*K floats, the peak of the loss
         # Sums over the batch of cos(t x) and sin(t x): the ECF's real and imaginary parts
         # before dividing by N. Stacked so that DDP needs a single collective.
-        sums = torch.stack([tx.cos().sum(dim=1), tx.sin().sum(dim=1)])  # (2, L, M, K)
+        sums = _TrigSums.apply(x, t)  # (2, L, M, K) == trig_sums_reference(x, t)
         n = torch.tensor(float(B), device=z.device, dtype=dtype)  # samples in the batch
 
         if distributed:
@@ -122,12 +176,10 @@ class SIGReg(torch.nn.Module):
             #    rank computes the same T, so each rank's z_r gets W * dT/dz_r, and DDP's mean
             #    over ranks brings the parameter gradient back to exactly dT/dtheta.
             # This is a collective: every rank must call forward, with the same L, M, K.
-            # torch 2.13 marks this all_reduce deprecated (FutureWarning) in favour of
-            # torch.distributed._functional_collectives.all_reduce, but that one has no
-            # autograd formula: using it would silently bring back the wrong gradient.
-            import torch.distributed.nn.functional as dist_fn  # not loaded by torch.distributed
-
-            sums = dist_fn.all_reduce(sums)  # (2, L, M, K) global sums, gradient-aware
+            # (torch.distributed.nn.functional.all_reduce does the same but is deprecated in
+            # torch 2.13, and its suggested replacement has no autograd formula: using that
+            # would silently bring back the wrong gradient. So we spell it out: _AllReduceSum.)
+            sums = _AllReduceSum.apply(sums)  # (2, L, M, K) global sums, gradient-aware
             dist.all_reduce(n)  # no gradient needed for the count
         ecf_re, ecf_im = sums / n  # each (L, M, K): ECF(t_k) = mean_b exp(i t_k x_b)
 

@@ -1,8 +1,8 @@
 """
 train.py -- train an action-conditioned JEPA world model on the toy driving logs.
 
-  python train.py                    # AD-E2E-JEPA, single-step loss (Eq. 12)
-  python train.py --rollout          # + teacher-forcing and rollout losses (Eq. 13, App. Eqs. 15-21)
+  python train.py                    # AD-E2E-JEPA, single-step loss (Eq. 11)
+  python train.py --rollout          # + teacher-forcing and rollout losses (Eq. 12, App. Eqs. 15-23)
   python train.py --model jepa-wm    # the paper's baselines: jepa-wm, dino-wm, lewm
   python train.py --no-sigreg        # the ablation the paper does not show (lambda = 0)
   torchrun --nproc_per_node=2 train.py --rollout   # data-parallel, as in nanoGPT
@@ -13,6 +13,7 @@ the loop, the report. One checkpoint file out/<run>/ckpt.pt holds everything nee
 resume (bit-exactly on CPU) or to rebuild the model.
 """
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -36,24 +37,24 @@ K, F = D.K, D.F
 
 def sigreg_groups(z):
     """(B, T, h, w, d) -> (T*h*w, B, d): every patch location and time step is its own group
-    of B samples (Eq. 11). LeWM's (B, T, 1, 1, d) gives one group per time step."""
+    of B samples (Eq. 10). LeWM's (B, T, 1, 1, d) gives one group per time step."""
     B, T, h, w, d = z.shape
     return z.permute(1, 2, 3, 0, 4).reshape(T * h * w, B, d)
 
 
 def single_step_loss(model, z, a, target):
-    """Eq. 12 prediction term: MSE(Pred(z_{t-K:t}, a_{t-K:t}), sg(z_{t-K+1:t+1})).
+    """Eq. 11 prediction term (Eq. 9): MSE(Pred(z_{t-K:t}, a_{t-K:t}), sg(z_{t-K+1:t+1})).
     z: (B, K+2, ...) latents; target: the same latents (detached unless lewm); a: (B, K+1, 3)."""
     z_hat = model.predict(z[:, :K + 1], a[:, :K + 1])          # (B, K+1, h, w, d)
     return F_.mse_loss(z_hat, target[:, 1:K + 2]), z_hat
 
 
-def rollout_loss(model, z, a, target):
-    """Eq. 13 without SIGReg: (L_TF + L_2 + ... + L_F) / F, with
+def rollout_loss(model, z, a, target, return_parts=False):
+    """Eq. 12 without SIGReg: (L_TF + L_2 + ... + L_F) / F, with
       L_TF = ((K+1) L[0] + sum_{k=1}^{F-1} L[k]) / (K+F)                     (App. Eq. 18)
       L[0] = MSE over the whole first window, L[k] = MSE on the window's last frame
       L_k  = MSE(zhat^AR_{t+k}, sg(z_{t+k})), k = 2..F, from ONE autoregressive rollout whose
-             context is detached before every predictor call after the first (Eqs. 19-21).
+             context is detached before every predictor call after the first (App. Eqs. 19-23).
     z: (B, K+1+F, h, w, d); a: (B, K+F, 3). Returns (loss, dict of terms)."""
     B, T = z.shape[:2]
     assert T == K + 1 + F, f"rollout loss needs K+1+F = {K + 1 + F} frames, got {T}"
@@ -67,22 +68,24 @@ def rollout_loss(model, z, a, target):
     l_tf = ((K + 1) * L[0] + sum(L[1:])) / (K + F)                          # Eq. 18
     # Autoregressive rollout from z_{t-K:t}, reusing the teacher-forced first prediction.
     z_ar = model.rollout(z[:, :K + 1], a[:, :K], a[:, K:K + F], tbptt=True, first_pred=out[:, 0, -1])
-    L_ar = [F_.mse_loss(z_ar[:, k - 1], target[:, K + k]) for k in range(2, F + 1)]  # Eq. 21
-    loss = (l_tf + sum(L_ar)) / F                                           # Eq. 13 (prediction part)
+    L_ar = [F_.mse_loss(z_ar[:, k - 1], target[:, K + k]) for k in range(2, F + 1)]  # Eq. 23
+    loss = (l_tf + sum(L_ar)) / F                                           # Eq. 12 (prediction part)
     terms = {"tf": l_tf.item(), **{f"ar{k}": L_ar[k - 2].item() for k in (2, F)}}
+    if return_parts:
+        return loss, terms, {"L": L, "tf": l_tf, "ar": L_ar}
     return loss, terms
 
 
 def compute_loss(model, batch, cfg, sigreg, step_gen):
     """All variants' objectives. batch: dict with 'x' (encoder features or frames) and 'a'."""
-    raw = model.module if hasattr(model, "module") else model
+    raw = model
     variant = raw.cfg.variant
     if variant == "lewm":
         z = raw.project(raw.encode(batch["x"]))          # trained end to end: no stop-gradient
         target = z
     elif variant == "ad-e2e-jepa":
         z = raw.project(batch["x"])                      # frozen features -> learnable projector
-        target = z.detach()                              # sg(z) (Eq. 8)
+        target = z.detach()                              # sg(z) (Eq. 9)
     else:                                                # jepa-wm, dino-wm: frozen dense patches
         z = batch["x"]
         target = z
@@ -93,12 +96,24 @@ def compute_loss(model, batch, cfg, sigreg, step_gen):
         terms = {}
     loss, terms["pred"] = pred, pred.item()
     if variant in ("ad-e2e-jepa", "lewm") and cfg["sigreg_weight"] > 0:
-        # Eq. 11 over every frame of the window (t-K..t+1, or t-K..t+F with --rollout).
+        # Eq. 10 over every frame of the window (t-K..t+1, or t-K..t+F with --rollout).
         reg = sigreg(sigreg_groups(z), generator=step_gen)
         loss = loss + cfg["sigreg_weight"] * reg
         terms["sigreg"] = reg.item()
     terms["loss"] = loss.item()
     return loss, terms
+
+
+class Objective(torch.nn.Module):
+    """The world model and its loss in one module, so that DDP wraps a forward() that runs
+    the whole objective (DDP only synchronizes gradients of work done inside forward())."""
+
+    def __init__(self, model, cfg, sigreg):
+        super().__init__()
+        self.model, self.cfg, self.sigreg = model, cfg, sigreg
+
+    def forward(self, batch, step_gen):
+        return compute_loss(self.model, batch, self.cfg, self.sigreg, step_gen)
 
 
 def lr_at(step, cfg):
@@ -110,13 +125,29 @@ def lr_at(step, cfg):
 
 
 @torch.no_grad()
-def encode_frames(model, frames, device, chunk=256):
-    """Frozen-encoder features of every frame, computed once: (n, Hp, Wp, D) float32 on CPU."""
+def encode_frames(model, frames, device, cache_dir=None, chunk=256):
+    """Frozen-encoder features of every frame: (n, Hp, Wp, D) float32 on CPU.
+    The encoder never changes, so the features are computed once and cached on disk, keyed by
+    a hash of the encoder's weights and of the frames (a different encoder or dataset never
+    reuses a stale cache)."""
+    path = None
+    if cache_dir is not None:
+        h = hashlib.sha256()
+        for k, v in sorted(model.encoder.state_dict().items()):
+            h.update(k.encode()); h.update(v.cpu().numpy().tobytes())
+        h.update(np.ascontiguousarray(frames[::97]).tobytes()); h.update(str(frames.shape).encode())
+        path = os.path.join(cache_dir, f"enc_{h.hexdigest()[:16]}.pt")
+        if os.path.exists(path):
+            return torch.load(path)
     out = []
     for i in range(0, len(frames), chunk):
         x = torch.from_numpy(frames[i:i + chunk]).to(device).permute(0, 3, 1, 2)   # (n, 3, H, W) uint8
         out.append(model.encode(x[:, None]).squeeze(1).float().cpu())             # (n, Hp, Wp, D)
-    return torch.cat(out)
+    out = torch.cat(out)
+    if path is not None:
+        os.makedirs(cache_dir, exist_ok=True)
+        save_atomic(out, path)
+    return out
 
 
 def make_batch(ds, feats, idx, T, device, variant):
@@ -134,7 +165,7 @@ def make_batch(ds, feats, idx, T, device, variant):
 def latent_stats(model, ds, feats, device, variant, n=512):
     """Collapse tracking: per-dimension std of the projected latents and their effective rank
     exp(H(sigma / sum sigma)) over n validation frames."""
-    raw = model.module if hasattr(model, "module") else model
+    raw = model
     idx = np.linspace(0, len(ds) - 1, min(n, len(ds))).astype(int)
     b = make_batch(ds, feats, idx, 1, device, variant)
     z = raw.project(raw.encode(b["x"])) if variant == "lewm" else (raw.project(b["x"]) if variant == "ad-e2e-jepa" else b["x"])
@@ -143,6 +174,29 @@ def latent_stats(model, ds, feats, device, variant, n=512):
     p = sv / sv.sum()
     return {"z_std": z.std(0).mean().item(), "z_std_min": z.std(0).min().item(),
             "eff_rank": torch.exp(-(p * torch.log(p + 1e-12)).sum()).item(), "dim": z.shape[1]}
+
+
+@torch.no_grad()
+def action_ranking(model, ds, feats, device, variant, n=64, seed=0):
+    """The diagnostic that moves before planning does: for n validation windows, predict
+    z_{t+1} under the true action a_t and under the a_t of the n-1 other windows; the share of
+    windows where the true action gives the prediction closest to the real z_{t+1} (hit@1),
+    or ranks in the top 5 (hit@5). Chance is 1/n and 5/n. A predictor that ignores its
+    action scores chance here even when its loss looks fine."""
+    raw = model
+    idx = np.random.default_rng(seed).choice(len(ds), size=min(n, len(ds)), replace=False)
+    b = make_batch(ds, feats, idx, K + 2, device, variant)
+    z = raw.project(raw.encode(b["x"])) if variant == "lewm" else (raw.project(b["x"]) if variant == "ad-e2e-jepa" else b["x"])
+    n = len(idx)
+    ctx = z[:, :K + 1].repeat_interleave(n, 0)                          # (n*n, K+1, h, w, d): window i, action j
+    a = b["a"][:, :K + 1].repeat_interleave(n, 0).clone()                # (n*n, K+1, 3)
+    a[:, -1] = b["a"][:, K].repeat(n, 1)                                 # swap in a_t of window j
+    pred = torch.cat([raw.predict(ctx[c:c + 1024], a[c:c + 1024])[:, -1] for c in range(0, n * n, 1024)])
+    d = (pred.view(n, n, -1) - z[:, K + 1].reshape(n, 1, -1)).pow(2).sum(-1)   # (n, n) distances
+    rank = (d < d.diagonal()[:, None]).sum(1)                            # how many beat the true action
+    copy = F_.mse_loss(z[:, K], z[:, K + 1]).item()                      # "repeat the last frame" baseline
+    return {"act_hit1": (rank < 1).float().mean().item() * 100, "act_hit5": (rank < 5).float().mean().item() * 100,
+            "copy_mse": copy}
 
 
 def save_atomic(obj, path):
@@ -179,15 +233,20 @@ def plot_curves(history, path):
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description="Train an AD-E2E-JEPA world model (or a baseline) on the toy world.")
     ap.add_argument("--model", default="ad-e2e-jepa", help="ad-e2e-jepa | jepa-wm | dino-wm | lewm")
-    ap.add_argument("--rollout", action="store_true", help="Eq. 13: teacher forcing over F windows + rollout losses")
+    ap.add_argument("--rollout", action="store_true", help="Eq. 12: teacher forcing over F windows + rollout losses")
     ap.add_argument("--no-sigreg", action="store_true", help="ablation: lambda = 0")
-    ap.add_argument("--sigreg-weight", type=float, default=0.09, help="lambda of Eq. 12 (paper: 0.09)")
+    ap.add_argument("--counterfactual", action="store_true",
+                    help="also train on the dataset's counterfactual windows (not in the paper; see README)")
+    ap.add_argument("--sigreg-weight", type=float, default=0.09, help="lambda of Eqs. 11-12 (paper: 0.09)")
+    ap.add_argument("--sigreg-directions", type=int, default=256,
+                    help="random directions M of SIGReg (paper: 1024; 256 is 4x cheaper on CPU, see README)")
     ap.add_argument("--data", default="data/toy", help="dataset folder (built automatically if missing)")
     ap.add_argument("--tiny-data", action="store_true", help="build/use the tiny dataset (tests)")
-    ap.add_argument("--out", default="out", help="runs folder; the run goes to OUT/<run name>")
-    ap.add_argument("--run", default=None, help="run name (default: derived from the model and flags)")
-    ap.add_argument("--max-steps", type=int, default=None, help="optimizer steps (default 3000, rollout 1500)")
-    ap.add_argument("--batch-size", type=int, default=64, help="global batch (split across DDP ranks)")
+    ap.add_argument("--out", default="out", help="runs folder; the run goes to OUT/<name>")
+    ap.add_argument("--name", default=None, help="run name: the run goes to OUT/NAME (default: from the model and flags)")
+    ap.add_argument("--max-steps", type=int, default=None, help="optimizer steps (default 1500, rollout 1000)")
+    ap.add_argument("--batch-size", type=int, default=None,
+                    help="global batch, split across DDP ranks (default 64, rollout 32)")
     ap.add_argument("--lr", type=float, default=None, help="peak LR (default 1e-3 * sqrt(batch/64))")
     ap.add_argument("--warmup-steps", type=int, default=100)
     ap.add_argument("--weight-decay", type=float, default=0.05)
@@ -196,6 +255,8 @@ def parse_args(argv=None):
     ap.add_argument("--eval-interval", type=int, default=250, help="steps between validation + checkpoint")
     ap.add_argument("--log-interval", type=int, default=50)
     ap.add_argument("--resume", action="store_true", help="continue OUT/<run>/ckpt.pt")
+    ap.add_argument("--stop-at-step", type=int, default=None,
+                    help="save a checkpoint and exit at this step, as if interrupted (tests resume with it)")
     ap.add_argument("--device", default="auto", help="auto | cpu | cuda | mps")
     ap.add_argument("--compile", action="store_true", help="torch.compile the model")
     ap.add_argument("--pred-depth", type=int, default=None, help="predictor depth (default from model.py)")
@@ -231,13 +292,17 @@ if __name__ == "__main__":
         sys.exit(f"error: unknown --model {args.model!r}: choose ad-e2e-jepa, jepa-wm, dino-wm or lewm")
     if args.no_sigreg and args.model in ("jepa-wm", "dino-wm"):
         sys.exit(f"error: --no-sigreg conflicts with --model {args.model}, which has no SIGReg term to drop")
+    if args.batch_size is None:                 # a rollout sample costs ~8x a single-step one
+        args.batch_size = 32 if args.rollout else 64
     if args.batch_size % world:
         sys.exit(f"error: --batch-size {args.batch_size} is not divisible by the {world} processes")
     cfg = dict(model=args.model, rollout=args.rollout, sigreg_weight=0.0 if args.no_sigreg else args.sigreg_weight,
-               batch_size=args.batch_size, max_steps=args.max_steps or (1500 if args.rollout else 3000),
+               batch_size=args.batch_size, max_steps=args.max_steps or (1000 if args.rollout else 1500),
                lr=args.lr or 1e-3 * math.sqrt(args.batch_size / 64), warmup_steps=args.warmup_steps,
-               weight_decay=args.weight_decay, grad_clip=args.grad_clip, seed=args.seed)
-    run = args.run or (args.model + ("-rollout" if args.rollout else "") + ("-nosigreg" if args.no_sigreg else ""))
+               weight_decay=args.weight_decay, grad_clip=args.grad_clip, seed=args.seed,
+               sigreg_directions=args.sigreg_directions, counterfactual=args.counterfactual)
+    run = args.name or (args.model + ("-rollout" if args.rollout else "") + ("-nosigreg" if args.no_sigreg else "")
+                       + ("-cf" if args.counterfactual else ""))
     run_dir = os.path.join(args.out, run)
     ckpt_path = os.path.join(run_dir, "ckpt.pt")
     torch.manual_seed(args.seed + rank)
@@ -258,6 +323,14 @@ if __name__ == "__main__":
     except D.DataError as e:
         sys.exit(f"error: {e}")
     data_hash = train_ds.meta["settings_hash"]
+    if args.counterfactual:
+        # Mix the counterfactual windows (same history, another trajectory's rendered future)
+        # into the training pool. Not in the paper: an ablated option (README "Counterfactuals").
+        if not len(train_ds.cf_win):
+            sys.exit(f"error: --counterfactual, but {args.data} has no counterfactual windows: build them with "
+                     f"`python data.py --out {args.data} --counterfactual 0.25`")
+        train_ds.win = np.concatenate([train_ds.win, train_ds.cf_win])
+        train_ds.actions = np.concatenate([train_ds.actions, train_ds.cf_actions])
     T = K + 1 + F if args.rollout else K + 2                # frames per training window
     print0(f"data {args.data} ({data_hash}): {len(train_ds)} train / {len(val_ds)} val windows, {T} frames each")
 
@@ -270,12 +343,12 @@ if __name__ == "__main__":
     start_step, history, ckpt = 0, [], None
     if args.resume:
         if not os.path.exists(ckpt_path):
-            sys.exit(f"error: --resume but no checkpoint at {ckpt_path}: drop --resume or pass the right --run/--out")
+            sys.exit(f"error: --resume but no checkpoint at {ckpt_path}: drop --resume or pass the right --name/--out")
         ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         for k in ("model", "rollout", "sigreg_weight", "batch_size", "max_steps", "lr", "seed"):
             if ckpt["config"][k] != cfg[k]:
                 sys.exit(f"error: --resume with {k}={cfg[k]!r} but the checkpoint was made with {k}="
-                         f"{ckpt['config'][k]!r}: use the same flags, or a new --run")
+                         f"{ckpt['config'][k]!r}: use the same flags, or a new --name")
         if ckpt["data_hash"] != data_hash:
             sys.exit(f"error: checkpoint was trained on data {ckpt['data_hash']}, {args.data} is {data_hash}")
         mcfg = ModelConfig(**ckpt["model_config"])
@@ -294,11 +367,12 @@ if __name__ == "__main__":
         start_step, history = ckpt["step"], ckpt["history"]
         print0(f"resumed {ckpt_path} at step {start_step}")
     raw_model = model
+    sigreg = SIGReg(num_directions=args.sigreg_directions).to(device)
+    objective = Objective(model, cfg, sigreg)
     if args.compile:
-        model = torch.compile(model)
+        objective = torch.compile(objective)
     if ddp:
-        model = DDP(model, device_ids=[int(os.environ["LOCAL_RANK"])] if device.startswith("cuda") else None)
-    sigreg = SIGReg().to(device)
+        objective = DDP(objective, device_ids=[int(os.environ["LOCAL_RANK"])] if device.startswith("cuda") else None)
     n_train = sum(p.numel() for p in params)
     print0(f"model {args.model}: {n_train / 1e6:.2f}M trainable parameters, device {device}, {world} process(es)")
 
@@ -306,8 +380,13 @@ if __name__ == "__main__":
     feats = {}
     if args.model != "lewm":
         t0 = time.time()
-        feats = {"train": encode_frames(raw_model, train_ds.frames, device),
-                 "val": encode_frames(raw_model, val_ds.frames, device)}
+        cache = os.path.join(args.data, "cache")
+        if ddp and not master:
+            dist.barrier()                      # rank 0 computes and caches the features first
+        feats = {"train": encode_frames(raw_model, train_ds.frames, device, cache),
+                 "val": encode_frames(raw_model, val_ds.frames, device, cache)}
+        if ddp and master:
+            dist.barrier()
         print0(f"encoded {len(train_ds.frames) + len(val_ds.frames)} frames with the frozen encoder in {time.time() - t0:.1f}s")
     train_feats, val_feats = feats.get("train"), feats.get("val")
     autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.startswith("cuda") else torch.autocast("cpu", enabled=False)
@@ -319,12 +398,19 @@ if __name__ == "__main__":
     val_idx = [val_gen.integers(0, len(val_ds), size=cfg["batch_size"]) for _ in range(4)]
 
     def evaluate():
+        """Loss on 4 fixed validation batches (each rank takes its slice of the global batch;
+        SIGReg sees the global batch through its distributed path; the MSE is averaged)."""
         model.eval()
+        losses = []
         with torch.no_grad(), autocast:
-            losses = [compute_loss(model, make_batch(val_ds, val_feats, vi, T, device, args.model), cfg, sigreg,
-                                   torch.Generator(device=device).manual_seed(7))[1]["loss"] for vi in val_idx]
+            for vi in val_idx:
+                b = make_batch(val_ds, val_feats, vi[rank * local_bs:(rank + 1) * local_bs], T, device, args.model)
+                losses.append(objective(b, torch.Generator(device=device).manual_seed(7))[1]["loss"])
         model.train()
-        return float(np.mean(losses))
+        v = torch.tensor(float(np.mean(losses)))
+        if ddp:
+            dist.all_reduce(v); v /= world
+        return v.item()
 
     def checkpoint(step):
         save_atomic({"model": raw_model.state_dict(), "optimizer": opt.state_dict(), "step": step,
@@ -345,7 +431,7 @@ if __name__ == "__main__":
         for group in opt.param_groups:
             group["lr"] = lr
         with autocast:
-            loss, terms = compute_loss(model, batch, cfg, sigreg, step_gen)
+            loss, terms = objective(batch, step_gen)
         if not torch.isfinite(loss):
             bad = [k for k, v in terms.items() if not math.isfinite(v)]
             sys.exit(f"error: non-finite loss at step {step} (terms {bad}); the last good checkpoint "
@@ -363,13 +449,19 @@ if __name__ == "__main__":
                    f" | lr {lr:.2e} | {dt * 1e3:.0f} ms/step {cfg['batch_size'] / dt:.0f} samples/s")
         if (step + 1) % args.eval_interval == 0 or step + 1 == cfg["max_steps"]:
             rec["val_loss"] = evaluate()
-            rec.update(latent_stats(model, val_ds, val_feats, device, args.model))
-            print0(f"  val loss {rec['val_loss']:.4f} | latent std {rec['z_std']:.3f} (min {rec['z_std_min']:.3f}) "
-                   f"| effective rank {rec['eff_rank']:.1f} / {rec['dim']}")
+            rec.update(latent_stats(raw_model, val_ds, val_feats, device, args.model))
+            rec.update(action_ranking(raw_model, val_ds, val_feats, device, args.model))
+            print0(f"  val loss {rec['val_loss']:.4f} (copy-last-frame mse {rec['copy_mse']:.4f}) | latent std "
+                   f"{rec['z_std']:.3f} (min {rec['z_std_min']:.3f}) | effective rank {rec['eff_rank']:.1f} / {rec['dim']}"
+                   f" | action ranking hit@1/5 {rec['act_hit1']:.0f}/{rec['act_hit5']:.0f} % (chance 2/8)")
         history.append(rec)
-        if master and ((step + 1) % args.eval_interval == 0 or step + 1 == cfg["max_steps"]):
+        stop_now = args.stop_at_step is not None and step + 1 == args.stop_at_step
+        if master and ((step + 1) % args.eval_interval == 0 or step + 1 == cfg["max_steps"] or stop_now):
             checkpoint(step + 1)
             last_good = step + 1
+        if stop_now:
+            print0(f"stopping at step {step + 1} as asked (--stop-at-step); continue with --resume")
+            break
     if master:
         plot_curves(history, os.path.join(run_dir, "curves.png"))
         final = {k: v for k, v in history[-1].items()}

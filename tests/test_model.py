@@ -101,7 +101,7 @@ def test_adaln_broadcast_on_non_square_grid():
     block, P = m.predictor.blocks[0], m.cfg.pred_dim
     B, T, n = 2, 4, 8
     x, c = torch.randn(B, T * n, P), torch.randn(B, T, P)
-    mask, rope = m.predictor.mask, (m.predictor.rope_cos, m.predictor.rope_sin)
+    mask, rope = m.predictor.mask, (m.predictor.rope_C, m.predictor.rope_S, m.predictor.rope_perm)
     mods = torch.stack([block.adaLN_modulation(c[:, i // n]) for i in range(T * n)], dim=1)  # (B, T*n, 6P)
     sh_a, sc_a, g_a, sh_m, sc_m, g_m = mods.split(P, dim=-1)
     ln = lambda v: F.layer_norm(v, (P,), eps=1e-6)

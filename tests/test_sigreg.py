@@ -184,3 +184,18 @@ def test_distributed_matches_single_process(tmp_path):
                                    atol=1e-6)
         assert r["scale_grad"].item() == pytest.approx(scale.grad.item(), rel=1e-5)
     assert not math.isclose(scale.grad.item(), 0.0, abs_tol=1e-3)  # a non-trivial gradient
+
+
+def test_fused_trig_sums_match_reference():
+    from sigreg import _TrigSums, trig_sums_reference, epps_pulley_weights
+    g = torch.Generator().manual_seed(0)
+    t, _ = epps_pulley_weights()
+    x = torch.randn(3, 16, 8, generator=g, dtype=torch.float64, requires_grad=True)
+    up = torch.randn(2, 3, 8, 17, generator=g, dtype=torch.float64)
+    a = _TrigSums.apply(x, t.double())
+    b = trig_sums_reference(x, t.double())
+    assert torch.allclose(a, b, atol=1e-10)
+    ga, = torch.autograd.grad((a * up).sum(), x)
+    gb, = torch.autograd.grad((b * up).sum(), x)
+    assert torch.allclose(ga, gb, atol=1e-10)
+    assert torch.autograd.gradcheck(lambda v: _TrigSums.apply(v, t.double()), (x[:1, :4, :2].detach().requires_grad_(),))

@@ -1,0 +1,124 @@
+"""
+bench.py -- how fast do we plan and train, and how close is that to the machine's matmul peak?
+
+  python bench.py                       # CPU: planning 256..8192 candidates, training step
+  python bench.py --dense-max 512       # largest vocabulary to time for the dense jepa-wm
+
+Prints a table and writes bench.json. All figures come from this one run (the machine is
+shared and noisy: compare ratios measured together, not numbers from different runs).
+  * matmul peak: a 2048^3 matmul in fp32 (and bf16), the yardstick for "MFU".
+  * planning: median time per scene of plan.plan_costs (encode K+2 frames, roll out N
+    candidates F steps, Eq. 13 cost) for ad-e2e-jepa and the dense jepa-wm at the same
+    predictor width; the speedup at equal N is the paper's headline (~100x on an A100).
+  * achieved FLOP/s of the rollout (analytic predictor FLOPs / time) and of a training step.
+  * peak memory (max RSS on CPU, max allocated on CUDA).
+Timings do not depend on the weights, so untrained models are used.
+"""
+import argparse
+import json
+import resource
+import time
+
+import numpy as np
+import torch
+
+import data as D
+import plan as P
+from model import ModelConfig, WorldModel
+from sigreg import SIGReg
+import train as TR
+
+
+def timeit(fn, reps=3, warmup=1, sync=lambda: None):
+    for _ in range(warmup):
+        fn()
+    sync()
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        sync()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def main():
+    ap = argparse.ArgumentParser(description="Planning / training speed benchmark.")
+    ap.add_argument("--device", default="auto")
+    ap.add_argument("--vocab", default="256,512,1024,2048,4096,8192", help="candidate counts to time")
+    ap.add_argument("--dense-max", type=int, default=256, help="largest N timed for jepa-wm (it is slow)")
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--json", default="bench.json")
+    args = ap.parse_args()
+    dev = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
+    sync = torch.cuda.synchronize if dev.startswith("cuda") else (lambda: None)
+    torch.manual_seed(0)
+    res = {"device": dev, "threads": torch.get_num_threads()}
+
+    # --- the yardstick: dense matmul throughput --------------------------------------------
+    for dt in (torch.float32, torch.bfloat16):
+        a = torch.randn(2048, 2048, device=dev).to(dt)
+        t = timeit(lambda: a @ a, reps=5, sync=sync)
+        res[f"matmul_gflops_{str(dt)[6:]}"] = 2 * 2048 ** 3 / t / 1e9
+    peak = res["matmul_gflops_float32"]
+    print(f"device {dev} ({res['threads']} threads): matmul fp32 {peak:.0f} GFLOP/s, "
+          f"bf16 {res['matmul_gflops_bfloat16']:.0f} GFLOP/s")
+
+    # --- planning time per scene ---------------------------------------------------------------
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 255, size=(D.K + 2, 64, 128, 3), dtype=np.uint8)
+    a_hist = rng.normal(size=(D.K, 3)) * [2.0, 0.1, 0.05]
+    plan_rows = []
+    for variant in ("ad-e2e-jepa", "jepa-wm"):
+        m = WorldModel(ModelConfig(variant=variant)).to(dev).eval()
+        for n in [int(v) for v in args.vocab.split(",")]:
+            if variant == "jepa-wm" and n > args.dense_max:
+                continue
+            cand = np.cumsum(rng.normal(size=(n, D.F, 3)) * [2.0, 0.2, 0.05], axis=1)
+            t = timeit(lambda: P.plan_costs(m, frames, a_hist, cand, batch=1024), reps=args.reps, sync=sync)
+            flops = m.predictor_flops(batch=n, T=D.K + 1) * D.F
+            plan_rows.append(dict(model=variant, vocab=n, time_s=t, rollout_gflops=flops / t / 1e9,
+                                  mfu_fp32=flops / t / 1e9 / peak))
+            print(f"  plan {variant:12s} N={n:5d}: {t:8.3f} s/scene  {flops / t / 1e9:7.1f} GFLOP/s "
+                  f"({100 * flops / t / 1e9 / peak:4.1f} % of fp32 matmul)")
+    res["plan"] = plan_rows
+    t_ad = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "ad-e2e-jepa"}
+    t_dense = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "jepa-wm"}
+    res["speedup_vs_jepa_wm"] = {n: t_dense[n] / t_ad[n] for n in t_dense if n in t_ad}
+    ns = sorted(t_ad)
+    res["time_growth_per_doubling"] = [t_ad[b] / t_ad[a] for a, b in zip(ns, ns[1:])]
+
+    # --- a training step (single-step loss, the default batch) ----------------------------------
+    m = WorldModel(ModelConfig()).to(dev)
+    sig = SIGReg(num_directions=256).to(dev)
+    cfg = dict(rollout=False, sigreg_weight=0.09)
+    B = 64
+    x = torch.randn(B, D.K + 2, 8, 16, 128, device=dev)
+    act = torch.randn(B, D.K + 1, 3, device=dev)
+    opt = torch.optim.AdamW([p for p in m.parameters() if p.requires_grad], lr=1e-4)
+
+    def step():
+        loss, _ = TR.compute_loss(m, {"x": x, "a": act}, cfg, sig, torch.Generator(device=dev).manual_seed(0))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    t = timeit(step, reps=args.reps, sync=sync)
+    flops = 3 * m.predictor_flops(batch=B, T=D.K + 1)          # forward + backward ~ 3x forward
+    res["train"] = dict(batch=B, step_s=t, samples_per_s=B / t, predictor_gflops=flops / t / 1e9,
+                        mfu_fp32=flops / t / 1e9 / peak)
+    print(f"  train step (batch {B}, single-step): {t * 1e3:.0f} ms, {B / t:.0f} samples/s, predictor "
+          f"{flops / t / 1e9:.1f} GFLOP/s ({100 * flops / t / 1e9 / peak:.1f} % of fp32 matmul)")
+    res["peak_memory_mb"] = (torch.cuda.max_memory_allocated() / 2 ** 20 if dev.startswith("cuda")
+                             else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+    print(f"speedup over jepa-wm: " + ", ".join(f"N={n}: {s:.0f}x" for n, s in res["speedup_vs_jepa_wm"].items()))
+    print(f"time growth per doubling of N: " + ", ".join(f"{g:.2f}" for g in res["time_growth_per_doubling"]))
+    print(f"peak memory {res['peak_memory_mb']:.0f} MB")
+    with open(args.json + ".tmp", "w") as fh:
+        json.dump(res, fh, indent=1)
+    import os
+    os.replace(args.json + ".tmp", args.json)
+    print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,91 @@
+"""plan.py: an oracle world model finds the ground truth; batched planning equals one-by-one;
+the script runs end to end and rejects bad input."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import torch
+
+import data as D
+import plan as P
+from model import ModelConfig, WorldModel
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+class OracleWM(torch.nn.Module):
+    """A 'world model' whose latent is the final pose it reaches: rollout composes the
+    candidate's actions exactly, and embed(goal frame) returns the ground truth's final pose."""
+
+    def __init__(self, gt_final):
+        super().__init__()
+        self.register_buffer("action_mean", torch.zeros(3))
+        self.gt_final = torch.tensor(gt_final, dtype=torch.float32)
+
+    def embed(self, x):                                     # (1, K+2, 3, H, W) -> (1, K+2, 1, 1, 3)
+        z = torch.zeros(x.shape[0], x.shape[1], 1, 1, 3)
+        z[:, -1, 0, 0] = self.gt_final                      # the goal frame's latent
+        return z
+
+    def rollout(self, z_ctx, a_ctx, acts):                  # exact dynamics in pose space
+        poses = D.poses_from_actions(acts.double().numpy())
+        out = torch.zeros(len(acts), acts.shape[1], 1, 1, 3)
+        out[:, :, 0, 0] = torch.from_numpy(poses).float()
+        return out
+
+
+def test_oracle_world_model_finds_the_ground_truth(tiny_data):
+    ds = D.Dataset(tiny_data, "test")
+    vocab = D.subsample_vocab(D.load_vocab(tiny_data), 32)
+    hits, picks_ok = [], []
+    for i in range(0, len(ds), 5):
+        gt = ds.poses[i, D.K + 1:]
+        cand = np.concatenate([vocab, gt[None]])
+        frames = ds.frames[ds.win[i, [0, 1, 2, 3, D.K + D.F]]]
+        costs = P.plan_costs(OracleWM(gt[-1]), frames, ds.actions[i, :D.K], cand)
+        hits.append(int((costs[:-1] <= costs[-1]).sum()) == 0)         # rank 0: top-1
+        # the pick among the vocabulary is the candidate with the closest final pose (Eq. 14)
+        d = ((vocab[:, -1] - gt[-1]) ** 2).sum(1)
+        picks_ok.append(np.argmin(costs[:-1]) == np.argmin(d))
+    assert all(hits) and all(picks_ok)
+
+
+def test_batched_planning_equals_one_by_one(tiny_data):
+    torch.manual_seed(0)
+    cfg = ModelConfig(enc_dim=32, enc_depth=1, enc_heads=2, pred_dim=32, pred_depth=2, pred_heads=2,
+                      adaln_init="small")
+    m = WorldModel(cfg).eval()
+    ds = D.Dataset(tiny_data, "test")
+    cand = D.subsample_vocab(D.load_vocab(tiny_data), 16)
+    frames = ds.frames[ds.win[0, [0, 1, 2, 3, D.K + D.F]]]
+    a = P.plan_costs(m, frames, ds.actions[0, :D.K], cand, batch=1024)
+    b = P.plan_costs(m, frames, ds.actions[0, :D.K], cand, batch=1)
+    assert np.allclose(a, b, rtol=1e-4, atol=1e-5) and np.std(a) > 0
+
+
+def test_candidate_actions_round_trip():
+    V = np.cumsum(np.random.default_rng(0).normal(size=(4, D.F, 3)) * [2, .3, .05], axis=1)
+    assert np.allclose(D.poses_from_actions(P.candidate_actions(V)), V)
+
+
+def test_plan_script_end_to_end(tiny_data, tiny_ckpt, tmp_path):
+    js = str(tmp_path / "r.json")
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "plan.py"), "--ckpt", tiny_ckpt, "--data", tiny_data,
+                        "--vocab", "16", "--perfect-scenes", "2", "--viz", "1", "--json", js],
+                       capture_output=True, text=True, cwd=ROOT, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.load(open(js))
+    for k in ("epdms", "epdms_dagger", "nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "fde", "dx", "dy",
+              "dtheta_deg", "goal_dist", "hit1", "hit5", "time_s", "scenes", "vocab", "model", "ckpt", "baselines"):
+        assert k in res, k
+    assert res["vocab"] == 16 and "pose oracle" in res["baselines"]
+    assert res["baselines"]["pose oracle"]["fde"] <= res["fde"] + 1e-9      # the vocabulary's best FDE
+    assert any(f.startswith("plan_viz_") for f in os.listdir(os.path.dirname(tiny_ckpt)))
+    for bad, msg in ((["--vocab", "100000"], "larger than the vocabulary"), (["--vocab", "0"], "positive integer"),
+                     (["--ckpt", str(tmp_path / "none.pt")], "does not exist")):
+        args = ["--ckpt", tiny_ckpt, "--data", tiny_data] + bad
+        r = subprocess.run([sys.executable, os.path.join(ROOT, "plan.py")] + args, capture_output=True, text=True,
+                           cwd=ROOT)
+        assert r.returncode != 0 and msg in r.stderr, (bad, r.stderr[-500:])
