@@ -47,7 +47,8 @@ def main():
     ap.add_argument("--device", default="auto")
     ap.add_argument("--vocab", default="256,512,1024,2048,4096,8192", help="candidate counts to time")
     ap.add_argument("--dense-max", type=int, default=256, help="largest N timed for jepa-wm (it is slow)")
-    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--reps", type=int, default=3, help="timed repetitions (1 above 1024 candidates)")
+    ap.add_argument("--dtype", default="bf16", choices=("bf16", "fp32"), help="planning precision, as plan.py")
     ap.add_argument("--json", default="bench.json")
     args = ap.parse_args()
     dev = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
@@ -69,18 +70,23 @@ def main():
     frames = rng.integers(0, 255, size=(D.K + 2, 64, 128, 3), dtype=np.uint8)
     a_hist = rng.normal(size=(D.K, 3)) * [2.0, 0.1, 0.05]
     plan_rows = []
+    peak_plan = res["matmul_gflops_bfloat16"] if args.dtype == "bf16" else peak
     for variant in ("ad-e2e-jepa", "jepa-wm"):
         m = WorldModel(ModelConfig(variant=variant)).to(dev).eval()
         for n in [int(v) for v in args.vocab.split(",")]:
             if variant == "jepa-wm" and n > args.dense_max:
                 continue
             cand = np.cumsum(rng.normal(size=(n, D.F, 3)) * [2.0, 0.2, 0.05], axis=1)
-            t = timeit(lambda: P.plan_costs(m, frames, a_hist, cand, batch=1024), reps=args.reps, sync=sync)
+            def run():
+                with torch.autocast("cuda" if dev.startswith("cuda") else "cpu", dtype=torch.bfloat16,
+                                    enabled=args.dtype == "bf16"):
+                    P.plan_costs(m, frames, a_hist, cand, batch=256)
+            t = timeit(run, reps=args.reps if n <= 1024 else 1, warmup=1 if n <= 2048 else 0, sync=sync)
             flops = m.predictor_flops(batch=n, T=D.K + 1) * D.F
             plan_rows.append(dict(model=variant, vocab=n, time_s=t, rollout_gflops=flops / t / 1e9,
-                                  mfu_fp32=flops / t / 1e9 / peak))
+                                  mfu=flops / t / 1e9 / peak_plan))
             print(f"  plan {variant:12s} N={n:5d}: {t:8.3f} s/scene  {flops / t / 1e9:7.1f} GFLOP/s "
-                  f"({100 * flops / t / 1e9 / peak:4.1f} % of fp32 matmul)")
+                  f"({100 * flops / t / 1e9 / peak_plan:4.1f} % of {args.dtype} matmul)")
     res["plan"] = plan_rows
     t_ad = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "ad-e2e-jepa"}
     t_dense = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "jepa-wm"}

@@ -1278,6 +1278,7 @@ def main(argv=None):
     ap.add_argument("--height", type=int, default=None, help="camera image height (default 64)")
     ap.add_argument("--width", type=int, default=None, help="camera image width (default 128)")
     ap.add_argument("--vocab-size", type=int, default=None, help="k-means anchors (default 8192; tiny: 64)")
+    ap.add_argument("--bench", action="store_true", help="print simulation and rendering throughput, build nothing")
     ap.add_argument("--counterfactual", type=float, default=None,
                     help="fraction of training windows that also get a counterfactual future (default 0)")
     args = ap.parse_args(argv)
@@ -1293,6 +1294,19 @@ def main(argv=None):
         if not 0.0 <= args.counterfactual <= 1.0:
             sys.exit(f"error: --counterfactual {args.counterfactual} must be a fraction in [0, 1]")
         cfg.counterfactual = args.counterfactual
+    if args.bench:
+        t0 = time.time(); m = build_map(cfg.seed, cfg.world); t_map = time.time() - t0
+        world = World(m, cfg.world, cfg.camera)
+        t0 = time.time(); world.camera(); t_tex = time.time() - t0
+        t0 = time.time(); log = world.simulate(cfg.seed, 30.0); t_sim = time.time() - t0
+        t0 = time.time()
+        for i in range(0, len(log["ego"]), STEP):
+            world.render(log["ego"][i], log["agents"][i], log["agent_colors"], log["lights"][i])
+        n = len(range(0, len(log["ego"]), STEP))
+        print(f"map {t_map:.2f}s, ground texture {t_tex:.2f}s, simulation {30.0 / t_sim:.0f}x real time "
+              f"({t_sim:.2f}s for 30 s), rendering {n / (time.time() - t0):.0f} frames/s "
+              f"({cfg.camera.height}x{cfg.camera.width}, supersample {cfg.camera.supersample}), one process")
+        return
     try:
         out = build_dataset(args.out, cfg, workers=args.workers, force=args.force, make_parents=default_out)
         if args.show:

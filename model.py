@@ -62,6 +62,8 @@ class ModelConfig:
     action_dim: int = 3           # a_t = [dx, dy, dtheta] (Eq. 3)
     adaln_init: str = "zero"      # AdaLN modulation init: "zero" (AdaLN-zero) or "small" (N(0, 0.02)); see initialize_weights
     dino_action_emb: int = 16     # dino-wm: action embedding width concatenated onto each patch
+    pred_residual: bool = False   # AdaLN predictor outputs z_j + delta instead of z_{j+1} (not in the
+                                  # paper; the final LayerNorm otherwise erases each token's norm)
     seed: int = 0                 # seed of the random (frozen) encoder's init
 
     def __post_init__(self):
@@ -280,6 +282,7 @@ class AdaLNPredictor(nn.Module):
         self.blocks = nn.ModuleList(AdaLNBlock(P, cfg.pred_heads, cfg.mlp_ratio) for _ in range(cfg.pred_depth))
         self.norm = nn.LayerNorm(P, eps=1e-6)
         self.out_proj = nn.Linear(P, d)
+        self.residual = cfg.pred_residual
         # Tables for the longest window; a T-frame window uses the first T*h*w rows (frame-major order).
         t, r, col = torch.meshgrid(torch.arange(cfg.frames), torch.arange(h), torch.arange(w), indexing="ij")
         cos, sin = rope_angles(torch.stack([t, r, col], dim=-1).view(-1, 3), P // cfg.pred_heads)  # (frames*h*w, 3, s/2)
@@ -297,7 +300,10 @@ class AdaLNPredictor(nn.Module):
         rope, mask = (self.rope_C[:L], self.rope_S[:L], self.rope_perm), self.mask[:L, :L]
         for block in self.blocks:
             x = block(x, c, mask, rope)
-        return self.out_proj(self.norm(x)).view(B, T, h, w, d)  # (B, T, h, w, d)
+        out = self.out_proj(self.norm(x)).view(B, T, h, w, d)  # (B, T, h, w, d)
+        # Optional residual form: the final LayerNorm removes each token's norm, so the plain
+        # predictor cannot even copy its input; z_j + delta makes "nothing moves" trivial.
+        return z + out if self.residual else out
 
 
 class ViTPredictor(nn.Module):

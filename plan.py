@@ -57,7 +57,7 @@ def candidate_actions(poses):
 
 
 @torch.no_grad()
-def plan_costs(model, frames, a_hist, cand_poses, batch=1024):
+def plan_costs(model, frames, a_hist, cand_poses, batch=256):
     """Eq. 13 for every candidate of one scene.
     frames: (K+2, H, W, 3) uint8 -- the K+1 context frames then the goal frame I_{t+F}
     a_hist: (K, 3) logged actions a_{t-K..t-1}; cand_poses: (N, F, 3). Returns costs (N,)."""
@@ -87,7 +87,7 @@ def perfect_costs(model, ds, i, cand_poses, batch=256):
         x = torch.from_numpy(views[j:j + batch]).to(dev).permute(0, 3, 1, 2)[:, None]
         zs.append(model.embed(x)[:, 0])
     zg = model.embed(torch.from_numpy(goal).to(dev).permute(2, 0, 1)[None, None])[:, 0]
-    return (torch.cat(zs) - zg).flatten(1).pow(2).sum(1).cpu().numpy()
+    return (torch.cat(zs) - zg).flatten(1).float().pow(2).sum(1).cpu().numpy()
 
 
 def table(rows, title):
@@ -152,7 +152,8 @@ def parse_args(argv=None):
     ap.add_argument("--scenes", type=int, default=0, help="evaluate N evenly spaced scenes (0 = all)")
     ap.add_argument("--perfect-scenes", type=int, default=50,
                     help="scenes for the perfect-world-model row (it renders N views per scene; 0 = skip)")
-    ap.add_argument("--batch", type=int, default=1024, help="candidates per rollout batch")
+    ap.add_argument("--batch", type=int, default=256,
+                    help="candidates per rollout batch (256 keeps the activations in cache on a CPU)")
     ap.add_argument("--device", default="auto", help="auto | cpu | cuda | mps")
     ap.add_argument("--viz", type=int, default=0, help="write K Figure-4 style PNGs")
     ap.add_argument("--json", default=None, help="results path (default <run dir>/plan_vocab<N>_<split>.json)")

@@ -184,6 +184,8 @@ def action_ranking(model, ds, feats, device, variant, n=64, seed=0):
     or ranks in the top 5 (hit@5). Chance is 1/n and 5/n. A predictor that ignores its
     action scores chance here even when its loss looks fine."""
     raw = model
+    h, w = raw.cfg.latent_grid
+    n = n if h * w <= 8 else 16        # the dense variants' n*n rollouts are 64x costlier per window
     idx = np.random.default_rng(seed).choice(len(ds), size=min(n, len(ds)), replace=False)
     b = make_batch(ds, feats, idx, K + 2, device, variant)
     z = raw.project(raw.encode(b["x"])) if variant == "lewm" else (raw.project(b["x"]) if variant == "ad-e2e-jepa" else b["x"])
@@ -262,6 +264,8 @@ def parse_args(argv=None):
     ap.add_argument("--pred-depth", type=int, default=None, help="predictor depth (default from model.py)")
     ap.add_argument("--pred-dim", type=int, default=None, help="predictor width (default from model.py)")
     ap.add_argument("--adaln-init", default=None, help="zero | small (modulation layer init)")
+    ap.add_argument("--pred-residual", action="store_true",
+                    help="predictor outputs z_j + delta (not in the paper; README 'Findings')")
     args = ap.parse_args(argv)
     return args
 
@@ -337,7 +341,8 @@ if __name__ == "__main__":
     # --- model -----------------------------------------------------------------------------
     H_img, W_img = train_ds.frames.shape[1:3]
     mcfg = ModelConfig(variant=args.model, img_h=H_img, img_w=W_img)
-    for k, v in (("pred_depth", args.pred_depth), ("pred_dim", args.pred_dim), ("adaln_init", args.adaln_init)):
+    for k, v in (("pred_depth", args.pred_depth), ("pred_dim", args.pred_dim), ("adaln_init", args.adaln_init),
+                 ("pred_residual", args.pred_residual or None)):
         if v is not None:
             setattr(mcfg, k, v)
     start_step, history, ckpt = 0, [], None
@@ -453,7 +458,7 @@ if __name__ == "__main__":
             rec.update(action_ranking(raw_model, val_ds, val_feats, device, args.model))
             print0(f"  val loss {rec['val_loss']:.4f} (copy-last-frame mse {rec['copy_mse']:.4f}) | latent std "
                    f"{rec['z_std']:.3f} (min {rec['z_std_min']:.3f}) | effective rank {rec['eff_rank']:.1f} / {rec['dim']}"
-                   f" | action ranking hit@1/5 {rec['act_hit1']:.0f}/{rec['act_hit5']:.0f} % (chance 2/8)")
+                   f" | action ranking hit@1/5 {rec['act_hit1']:.0f}/{rec['act_hit5']:.0f} %")
         history.append(rec)
         stop_now = args.stop_at_step is not None and step + 1 == args.stop_at_step
         if master and ((step + 1) % args.eval_interval == 0 or step + 1 == cfg["max_steps"] or stop_now):
