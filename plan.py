@@ -109,11 +109,18 @@ def table(rows, title):
 
 def summarize(ds, scenes, picks, gt_rank=None, times=None):
     """Score picked plans {scene: (8, 3)} with metrics.py; EC against the previous scene's pick."""
-    per = []
+    per, built = [], {}
+
+    def scene(j):
+        if j not in built:
+            built[j] = ds.scoring_scene(j)
+        return built[j]
     for i in scenes:
-        sc = ds.scoring_scene(i)
+        # each scene is built once (also as its successor's EC neighbour), so metrics.py's
+        # per-scene cache (lane segments, the expert's scores) is reused
+        sc = scene(i)
         p = ds.prev[i]
-        prev = (picks[p], ds.scoring_scene(p)) if p in picks else (None, None)
+        prev = (picks[p], scene(p)) if p in picks else (None, None)
         per.append(M.score_scene(picks[i], sc, prev_plan=prev[0], prev_scene=prev[1]))
     out = M.aggregate(per)
     err = M.displacement_errors(np.stack([picks[i] for i in scenes]), ds.poses[scenes, K + 1:])
