@@ -76,19 +76,23 @@ def rollout_loss(model, z, a, target, return_parts=False):
     return loss, terms
 
 
+def latents(model, x):
+    """What each variant predicts in: lewm encodes frames (trained encoder, CLS -> MLP),
+    ad-e2e-jepa projects the cached frozen features, jepa-wm / dino-wm use them as they are."""
+    variant = model.cfg.variant
+    if variant == "lewm":
+        return model.project(model.encode(x))
+    return model.project(x) if variant == "ad-e2e-jepa" else x
+
+
 def compute_loss(model, batch, cfg, sigreg, step_gen):
     """All variants' objectives. batch: dict with 'x' (encoder features or frames) and 'a'."""
     raw = model
     variant = raw.cfg.variant
-    if variant == "lewm":
-        z = raw.project(raw.encode(batch["x"]))          # trained end to end: no stop-gradient
-        target = z
-    elif variant == "ad-e2e-jepa":
-        z = raw.project(batch["x"])                      # frozen features -> learnable projector
-        target = z.detach()                              # sg(z) (Eq. 9)
-    else:                                                # jepa-wm, dino-wm: frozen dense patches
-        z = batch["x"]
-        target = z
+    z = latents(raw, batch["x"])
+    # sg(z) (Eq. 9) for ad-e2e-jepa's projected targets; lewm trains end to end (no stop-
+    # gradient); jepa-wm / dino-wm targets are frozen encoder patches (no gradient anyway).
+    target = z.detach() if variant == "ad-e2e-jepa" else z
     if cfg["rollout"]:
         pred, terms = rollout_loss(model, z, batch["a"], target)
     else:
@@ -168,7 +172,7 @@ def latent_stats(model, ds, feats, device, variant, n=512):
     raw = model
     idx = np.linspace(0, len(ds) - 1, min(n, len(ds))).astype(int)
     b = make_batch(ds, feats, idx, 1, device, variant)
-    z = raw.project(raw.encode(b["x"])) if variant == "lewm" else (raw.project(b["x"]) if variant == "ad-e2e-jepa" else b["x"])
+    z = latents(raw, b["x"])
     z = z.flatten(0, -2).float()                                            # (n * tokens, d)
     sv = torch.linalg.svdvals(z - z.mean(0))
     p = sv / sv.sum()
@@ -188,7 +192,7 @@ def action_ranking(model, ds, feats, device, variant, n=64, seed=0):
     n = n if h * w <= 8 else 16        # the dense variants' n*n rollouts are 64x costlier per window
     idx = np.random.default_rng(seed).choice(len(ds), size=min(n, len(ds)), replace=False)
     b = make_batch(ds, feats, idx, K + 2, device, variant)
-    z = raw.project(raw.encode(b["x"])) if variant == "lewm" else (raw.project(b["x"]) if variant == "ad-e2e-jepa" else b["x"])
+    z = latents(raw, b["x"])
     n = len(idx)
     ctx = z[:, :K + 1].repeat_interleave(n, 0)                          # (n*n, K+1, h, w, d): window i, action j
     a = b["a"][:, :K + 1].repeat_interleave(n, 0).clone()                # (n*n, K+1, 3)
