@@ -104,6 +104,11 @@ class DataConfig:
     # then 8 frames rendered along another window's 4-s trajectory (agents and lights as
     # logged). Off by default: the paper trains on logs only. See README "Counterfactuals".
     counterfactual: float = 0.0
+    # Of those futures, the share drawn from the EXPLORE family (random speed, acceleration and
+    # yaw-rate profiles that cover the planning vocabulary, `explore_future`) rather than
+    # copied from another window of the log. The logs alone hardly vary the action for a given
+    # history; the planner asks about every candidate. See README "Counterfactuals".
+    counterfactual_explore: float = 0.5
     world: WorldConfig = field(default_factory=WorldConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
 
@@ -115,7 +120,10 @@ class DataConfig:
                           vocab_size=64, world=WorldConfig(grid=2, n_agents=10))
 
     def settings_hash(self):
-        blob = json.dumps({"v": GENERATOR_VERSION, **asdict(self)}, sort_keys=True)
+        d = asdict(self)
+        if not self.counterfactual:            # settings that change nothing do not change the hash
+            d.pop("counterfactual_explore")
+        blob = json.dumps({"v": GENERATOR_VERSION, **d}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
     def split_plan(self):
@@ -845,15 +853,39 @@ def _build_map_job(args):
         if split == "train" and cfg.counterfactual > 0:
             rng = np.random.default_rng([map_seed, k, 99])
             _save_npz(os.path.join(root, split, name, "cf.npz"),
-                      render_counterfactuals(world, log, cfg.counterfactual, rng, os.path.join(root, split, name)))
+                      render_counterfactuals(world, log, cfg.counterfactual, rng, os.path.join(root, split, name),
+                                             explore=cfg.counterfactual_explore))
         names.append(name)
     return split, names
 
 
-def render_counterfactuals(world, log, frac, rng, log_dir):
+def arc_trajectory(v0, acc, w0, w1, dt=1.0 / HZ_SIM, v_max=12.0):
+    """The 4-s trajectory (F, 3) of a car in its own frame with speed and yaw rate
+        v_k = clip(v0 + acc * t_k, 0, v_max),   w_k = w0 + (w1 - w0) * t_k / 4 s,   t_k = k dt,
+    integrated at 10 Hz (Euler: theta_k = sum_j<=k w_j dt, x_k = sum_j<=k v_j cos(theta_j) dt,
+    y_k likewise with sin), sampled at the camera's 2 Hz."""
+    t = np.arange(1, F * STEP + 1) * dt                                     # (40,) 10 Hz times
+    v = np.clip(v0 + acc * t, 0.0, v_max)
+    th = np.cumsum((w0 + (w1 - w0) * t / (F * STEP * dt)) * dt)
+    x, y = np.cumsum(v * np.cos(th) * dt), np.cumsum(v * np.sin(th) * dt)
+    return np.stack([x, y, wrap_angle(th)], -1)[STEP - 1::STEP]             # (F, 3) at 2 Hz
+
+
+def explore_future(rng):
+    """A random 4-s trajectory (F, 3) in the current ego frame, from a family wide enough to
+    cover the planning vocabulary (final headings up to ~+-90 deg, 0-45 m; the vocabulary's
+    256 candidates reach +-96 deg and 39 m): `arc_trajectory` with
+        v0 ~ U(0, 11) m/s, acc ~ U(-2.5, 1.5) m/s^2, w0, w1 ~ U(-0.4, 0.4) rad/s (0 with p = 0.25)."""
+    v0, acc = rng.uniform(0, 11), rng.uniform(-2.5, 1.5)
+    w0, w1 = rng.uniform(-0.4, 0.4, size=2) * (rng.random() > 0.25)
+    return arc_trajectory(v0, acc, w0, w1)
+
+
+def render_counterfactuals(world, log, frac, rng, log_dir, explore=0.5):
     """Counterfactual futures for a fraction of a log's windows: keep the history, replace
-    the 4-s future by the trajectory of another window of the log (mirrored left/right half of
-    the time), rendered from the poses it would reach (others do not react: as logged).
+    the 4-s future by either (share `explore`) a random trajectory of `explore_future`, or the
+    trajectory of another window of the log (mirrored left/right half of the time); render the
+    camera from the poses it would reach (others do not react: as logged).
     Writes cf_frames/JJJJ_K.png; returns {cf_start (n,) current 2 Hz frame, cf_poses (n, F, 3)}."""
     ego2 = log["ego"][::STEP]
     n_win = len(ego2) - WINDOW + 1
@@ -867,6 +899,8 @@ def render_counterfactuals(world, log, frac, rng, log_dir):
         P = relative(ego2[donor][None], ego2[donor + 1:donor + 1 + F])       # (F, 3) in the donor's frame
         if rng.random() < 0.5:
             P = P * np.array([1.0, -1.0, -1.0])                               # mirror: left <-> right
+        if rng.random() < explore:
+            P = explore_future(rng)
         pw = compose(np.broadcast_to(ego2[cur], P.shape), P)                 # world poses to render
         for k_, p in enumerate(pw):
             i = (cur + 1 + k_) * STEP

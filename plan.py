@@ -90,6 +90,34 @@ def perfect_costs(model, ds, i, cand_poses, batch=256):
     return (torch.cat(zs) - zg).flatten(1).float().pow(2).sum(1).cpu().numpy()
 
 
+def distance_sweep(model, ds, scenes, autocast, scales=np.linspace(0.5, 1.5, 11)):
+    """Does the model know how FAR a candidate goes? For each scene, the candidates are the
+    ground-truth path with every position scaled by s (headings kept): s = 1 is the truth, s = 0.8
+    stops 20 % short. Returns the learned and the perfect world model's costs, each normalized by
+    its maximum over s and averaged over scenes, and the argmin s per scene. A model whose learned
+    curve is flat where the perfect one has a sharp minimum at s = 1 cannot plan the distance."""
+    learned, perfect, best = [], [], []
+    for i in scenes:
+        gt = ds.poses[i, K + 1:]                                              # (F, 3)
+        cand = np.stack([np.concatenate([gt[:, :2] * s, gt[:, 2:]], 1) for s in scales])   # (S, F, 3)
+        frames = ds.frames[ds.win[i, [0, 1, 2, 3, K + F]]]
+        with autocast:
+            lc = plan_costs(model, frames, ds.actions[i, :K], cand)
+            pc = perfect_costs(model, ds, i, cand)
+        learned.append(lc / lc.max()); perfect.append(pc / pc.max())
+        best.append((scales[lc.argmin()], scales[pc.argmin()]))
+    best = np.array(best)
+    return dict(scales=scales.tolist(), learned=np.mean(learned, 0).tolist(), perfect=np.mean(perfect, 0).tolist(),
+                argmin_err_learned=float(np.abs(best[:, 0] - 1).mean()), argmin_err_perfect=float(np.abs(best[:, 1] - 1).mean()),
+                scenes=len(scenes))
+
+
+def rank_corr(a, b):
+    """Spearman's rank correlation of two cost vectors (ties broken by order)."""
+    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
 def table(rows, title):
     """Print rows in the layout of the paper's Table 1 and Table 4."""
     print(f"\n{title}")
@@ -165,6 +193,9 @@ def parse_args(argv=None):
     ap.add_argument("--viz", type=int, default=0, help="write K Figure-4 style PNGs")
     ap.add_argument("--json", default=None, help="results path (default <run dir>/plan_vocab<N>_<split>.json)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the random-candidate baseline")
+    ap.add_argument("--distance-sweep", type=int, default=0, metavar="N",
+                    help="diagnostic only: on N scenes (of those with goals > 10 m), learned vs perfect cost of the "
+                         "ground-truth path scaled by 0.5..1.5 (does the model know how far a candidate goes?)")
     ap.add_argument("--dtype", default="bf16", choices=("bf16", "fp32"), help="rollout precision (autocast)")
     return ap.parse_args(argv)
 
@@ -192,10 +223,21 @@ if __name__ == "__main__":
     # bf16 matmuls: 2.5x faster planning on this CPU (AMX) and on GPUs; --dtype fp32 to compare.
     autocast = torch.autocast("cuda" if device.startswith("cuda") else "cpu", dtype=torch.bfloat16,
                               enabled=args.dtype == "bf16")
+    if args.distance_sweep > 0:
+        far = [i for i in scenes if np.linalg.norm(ds.poses[i, -1, :2]) > 10.0]
+        pick = np.array(far)[np.unique(np.linspace(0, len(far) - 1, min(args.distance_sweep, len(far))).astype(int))]
+        r = distance_sweep(model, ds, pick, autocast)
+        print(f"distance sweep, {r['scenes']} {args.split} scenes: costs of the true path scaled by s "
+              f"(normalized by the max over s, mean over scenes)")
+        print("s        " + " ".join(f"{s:5.2f}" for s in r["scales"]))
+        print("learned  " + " ".join(f"{c:5.2f}" for c in r["learned"]))
+        print("perfect  " + " ".join(f"{c:5.2f}" for c in r["perfect"]))
+        print(f"mean |argmin s - 1|: learned {r['argmin_err_learned']:.2f}, perfect {r['argmin_err_perfect']:.2f}")
+        sys.exit(0)
     print(f"planning with {variant} ({ckpt_path}) on {len(scenes)} {args.split} scenes, {len(vocab)} candidates, {device}")
 
     # --- the world model plans ---------------------------------------------------------------
-    picks, ranks, times = {}, {}, []
+    picks, ranks, times, all_costs = {}, {}, [], {}
     run_dir = os.path.dirname(ckpt_path)
     viz_scenes = set(scenes[np.linspace(0, len(scenes) - 1, args.viz).astype(int)]) if args.viz else set()
     for n, i in enumerate(scenes):
@@ -209,7 +251,7 @@ if __name__ == "__main__":
             torch.cuda.synchronize()
         if n >= 2:
             times.append(time.perf_counter() - t0)                            # median after warm-up
-        picks[i] = vocab[sel]
+        picks[i], all_costs[i] = vocab[sel], costs
         ranks[i] = int((costs[:-1] <= costs[-1]).sum())                       # Eq. 27: ties count against
         if i in viz_scenes:
             viz(ds, i, vocab, costs[:-1], vocab[sel], os.path.join(run_dir, f"plan_viz_{i}.png"))
@@ -231,14 +273,20 @@ if __name__ == "__main__":
     base["random candidate"] = summarize(ds, scenes, {i: vocab[rng.integers(len(vocab))] for i in scenes})
     if args.perfect_scenes > 0:
         ps = scenes[np.unique(np.linspace(0, len(scenes) - 1, min(args.perfect_scenes, len(scenes))).astype(int))]
-        pp, pr = {}, {}
+        pp, pr, rho = {}, {}, []
         for i in ps:
             cand = np.concatenate([vocab, ds.poses[i, K + 1:][None]])
             with autocast:
                 c = perfect_costs(model, ds, i, cand)
             pp[i], pr[i] = vocab[int(np.argmin(c[:-1]))], int((c[:-1] <= c[-1]).sum())
+            rho.append(rank_corr(all_costs[i], c))
         base[f"perfect world model ({len(ps)} sc.)"] = summarize(ds, ps, pp, pr)
         base[f"learned model, same {len(ps)} sc."] = summarize(ds, ps, picks, ranks)
+        # The diagnostic that says WHY a model plans as it does: does it order the candidates as
+        # the true futures do? 1 = the perfect model's ranking, 0 = unrelated.
+        results["cost_rank_corr"] = float(np.mean(rho))
+        print(f"rank correlation of the learned costs with the perfect world model's (Spearman, "
+              f"{len(ps)} scenes): {results['cost_rank_corr']:.3f}")
 
     results.update(vocab=len(vocab), model=variant, ckpt=ckpt_path, split=args.split, device=device, dtype=args.dtype,
                    baselines=base)

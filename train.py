@@ -92,7 +92,10 @@ def compute_loss(model, batch, cfg, sigreg, step_gen):
     z = latents(raw, batch["x"])
     # sg(z) (Eq. 9) for ad-e2e-jepa's projected targets; lewm trains end to end (no stop-
     # gradient); jepa-wm / dino-wm targets are frozen encoder patches (no gradient anyway).
-    target = z.detach() if variant == "ad-e2e-jepa" else z
+    # --target-grad (not in the paper) drops the stop-gradient: the projector is then also
+    # trained to make its targets predictable, as LeWM trains its encoder (SIGReg alone
+    # prevents the collapse).
+    target = z.detach() if variant == "ad-e2e-jepa" and not cfg.get("target_grad") else z
     if cfg["rollout"]:
         pred, terms = rollout_loss(model, z, batch["a"], target)
     else:
@@ -154,14 +157,17 @@ def encode_frames(model, frames, device, cache_dir=None, chunk=256):
     return out
 
 
-def make_batch(ds, feats, idx, T, device, variant):
-    """Windows idx (B,) -> {'x': (B, T, ...) features or frames, 'a': (B, T-1, 3) actions}."""
-    fr = ds.win[idx, :T]                                                    # (B, T) frame indices
+def make_batch(ds, feats, idx, T, device, variant, off=None):
+    """Windows idx (B,) -> {'x': (B, T, ...) features or frames, 'a': (B, T-1, 3) actions}.
+    off (B,): the sample starts `off` frames into its window (frames win[idx, off:off+T])."""
+    off = np.zeros(len(idx), int) if off is None else np.asarray(off)
+    cols = off[:, None] + np.arange(T)                                      # (B, T) positions in the window
+    fr = ds.win[np.asarray(idx)[:, None], cols]                             # (B, T) frame indices
     if variant == "lewm":
         x = torch.from_numpy(ds.frames[fr]).permute(0, 1, 4, 2, 3)          # (B, T, 3, H, W) uint8
     else:
         x = feats[torch.from_numpy(fr)]                                     # (B, T, Hp, Wp, D)
-    a = torch.from_numpy(ds.actions[idx, :T - 1]).float()                   # (B, T-1, 3)
+    a = torch.from_numpy(ds.actions[np.asarray(idx)[:, None], cols[:, :-1]]).float()   # (B, T-1, 3)
     return {"x": x.to(device), "a": a.to(device)}
 
 
@@ -243,6 +249,10 @@ def parse_args(argv=None):
     ap.add_argument("--no-sigreg", action="store_true", help="ablation: lambda = 0")
     ap.add_argument("--counterfactual", action="store_true",
                     help="also train on the dataset's counterfactual windows (not in the paper; see README)")
+    ap.add_argument("--encoder", default=None,
+                    help="frozen encoder weights from pretrain.py (default: the fixed-seed random ViT)")
+    ap.add_argument("--target-grad", action="store_true",
+                    help="no stop-gradient on the ad-e2e-jepa targets (not in the paper; see README Findings)")
     ap.add_argument("--sigreg-weight", type=float, default=0.09, help="lambda of Eqs. 11-12 (paper: 0.09)")
     ap.add_argument("--sigreg-directions", type=int, default=256,
                     help="random directions M of SIGReg (paper: 1024; 256 is 4x cheaper on CPU, see README)")
@@ -308,7 +318,8 @@ if __name__ == "__main__":
                batch_size=args.batch_size, max_steps=args.max_steps or (1000 if args.rollout else 1500),
                lr=args.lr or 1e-3 * math.sqrt(args.batch_size / 64), warmup_steps=args.warmup_steps,
                weight_decay=args.weight_decay, grad_clip=args.grad_clip, seed=args.seed,
-               sigreg_directions=args.sigreg_directions, counterfactual=args.counterfactual)
+               sigreg_directions=args.sigreg_directions, counterfactual=args.counterfactual,
+               target_grad=args.target_grad, encoder=args.encoder)
     run = args.name or (args.model + ("-rollout" if args.rollout else "") + ("-nosigreg" if args.no_sigreg else "")
                        + ("-cf" if args.counterfactual else ""))
     run_dir = os.path.join(args.out, run)
@@ -337,10 +348,21 @@ if __name__ == "__main__":
         if not len(train_ds.cf_win):
             sys.exit(f"error: --counterfactual, but {args.data} has no counterfactual windows: build them with "
                      f"`python data.py --out {args.data} --counterfactual 0.25`")
+        n_log = len(train_ds.win)
         train_ds.win = np.concatenate([train_ds.win, train_ds.cf_win])
         train_ds.actions = np.concatenate([train_ds.actions, train_ds.cf_actions])
     T = K + 1 + F if args.rollout else K + 2                # frames per training window
-    print0(f"data {args.data} ({data_hash}): {len(train_ds)} train / {len(val_ds)} val windows, {T} frames each")
+    # The training samples: (window, offset) pairs, a sample being frames win[w, off:off+T].
+    # A logged window is used from its start (logged windows already start at every frame of a
+    # log). A counterfactual window with the single-step loss is used at every offset 0..F-1,
+    # so each frame of its rendered future is a target once, from a context that is partly
+    # counterfactual itself (the states a planner's rollout visits).
+    pool_w, pool_off = np.arange(len(train_ds)), np.zeros(len(train_ds), int)
+    if args.counterfactual and not args.rollout:
+        cf = np.arange(n_log, len(train_ds))
+        pool_w = np.concatenate([np.arange(n_log), np.repeat(cf, F)])
+        pool_off = np.concatenate([np.zeros(n_log, int), np.tile(np.arange(F), len(cf))])
+    print0(f"data {args.data} ({data_hash}): {len(pool_w)} train samples / {len(val_ds)} val windows, {T} frames each")
 
     # --- model -----------------------------------------------------------------------------
     H_img, W_img = train_ds.frames.shape[1:3]
@@ -354,14 +376,25 @@ if __name__ == "__main__":
         if not os.path.exists(ckpt_path):
             sys.exit(f"error: --resume but no checkpoint at {ckpt_path}: drop --resume or pass the right --name/--out")
         ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        for k in ("model", "rollout", "sigreg_weight", "batch_size", "max_steps", "lr", "seed"):
-            if ckpt["config"][k] != cfg[k]:
+        for k in ("model", "rollout", "sigreg_weight", "batch_size", "max_steps", "lr", "seed", "encoder"):
+            if ckpt["config"].get(k) != cfg[k]:
                 sys.exit(f"error: --resume with {k}={cfg[k]!r} but the checkpoint was made with {k}="
-                         f"{ckpt['config'][k]!r}: use the same flags, or a new --name")
+                         f"{ckpt['config'].get(k)!r}: use the same flags, or a new --name")
         if ckpt["data_hash"] != data_hash:
             sys.exit(f"error: checkpoint was trained on data {ckpt['data_hash']}, {args.data} is {data_hash}")
         mcfg = ModelConfig(**ckpt["model_config"])
     model = WorldModel(mcfg).to(device)
+    if args.encoder:
+        # A pretrained encoder (pretrain.py) replaces the random one; it stays frozen. Its weights
+        # are in every checkpoint's state dict, so plan.py and --resume need nothing else.
+        if args.model != "ad-e2e-jepa":
+            sys.exit(f"error: --encoder is for --model ad-e2e-jepa (got {args.model}); the baselines keep their encoders")
+        try:
+            enc_ckpt = torch.load(args.encoder, map_location="cpu", weights_only=False)
+            model.encoder.load_state_dict(enc_ckpt["encoder"])
+        except (OSError, KeyError, RuntimeError) as e:
+            sys.exit(f"error: cannot load an encoder from {args.encoder} ({e.__class__.__name__}: {str(e)[:200]}); "
+                     f"make one with `python pretrain.py` (same image size and encoder config)")
     # Actions are normalized by training-set statistics that travel with the checkpoint.
     acts = torch.from_numpy(train_ds.actions.reshape(-1, 3)).float()
     model.action_mean.copy_(acts.mean(0)); model.action_std.copy_(acts.std(0) + 1e-6)
@@ -433,8 +466,8 @@ if __name__ == "__main__":
         # (seed, step): resuming reproduces an uninterrupted run exactly, and every DDP rank
         # draws the same global batch and directions (each rank then takes its slice).
         g = np.random.default_rng([cfg["seed"], step])
-        idx = g.integers(0, len(train_ds), size=cfg["batch_size"])[rank * local_bs:(rank + 1) * local_bs]
-        batch = make_batch(train_ds, train_feats, idx, T, device, args.model)
+        pick = g.integers(0, len(pool_w), size=cfg["batch_size"])[rank * local_bs:(rank + 1) * local_bs]
+        batch = make_batch(train_ds, train_feats, pool_w[pick], T, device, args.model, pool_off[pick])
         step_gen = torch.Generator(device=device).manual_seed(cfg["seed"] * 1_000_003 + step)
         lr = lr_at(step, cfg)
         for group in opt.param_groups:

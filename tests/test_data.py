@@ -38,6 +38,54 @@ def test_windows_stay_inside_one_log(tiny_data):
     assert (ds.win[ds.prev >= 0, 0] - ds.win[p, 0] == 1).all()
 
 
+def test_arc_trajectory_closed_forms():
+    n = np.arange(1, D.F + 1) * D.STEP                          # 10 Hz step index of each 2 Hz pose
+    dt = 1.0 / D.HZ_SIM
+    # constant speed v and yaw rate w: x_n = v dt sum_{k<=n} cos(k a), a = w dt, a geometric sum
+    v, w = 10.0, 0.2
+    a = w * dt
+    P = D.arc_trajectory(v, 0.0, w, w)
+    c = v * dt * np.sin(n * a / 2) / np.sin(a / 2)
+    assert np.allclose(P[:, 0], c * np.cos((n + 1) * a / 2), atol=1e-9)
+    assert np.allclose(P[:, 1], c * np.sin((n + 1) * a / 2), atol=1e-9)
+    assert np.allclose(P[:, 2], n * a, atol=1e-12)
+    # braking from 4 m/s at 2 m/s^2 in a straight line: v_k = 4 - 0.2 k until k = 20, then 0
+    P = D.arc_trajectory(4.0, -2.0, 0.0, 0.0)
+    m = np.minimum(n, 20)
+    assert np.allclose(P[:, 1:], 0.0)
+    assert np.allclose(P[:, 0], dt * (4 * m - 0.1 * m * (m + 1)), atol=1e-9)
+    # the explore family spans both turning directions and standstill-to-fast futures
+    rng = np.random.default_rng(0)
+    E = np.array([D.explore_future(rng) for _ in range(500)])
+    assert E[:, -1, 2].min() < np.radians(-60) and E[:, -1, 2].max() > np.radians(60)
+    dist = np.linalg.norm(E[:, -1, :2], axis=1)
+    assert dist.min() < 2.0 and dist.max() > 35.0
+
+
+def test_counterfactual_futures_are_true_renders(tmp_path):
+    """A counterfactual window keeps its logged history and its future frames are the camera
+    rendered from the counterfactual poses (checked against a fresh render through Dataset)."""
+    root = str(tmp_path / "cf")
+    cfg = D.DataConfig.tiny()
+    cfg.counterfactual = 0.5
+    D.build_dataset(root, cfg, workers=2, verbose=False)
+    ds = D.Dataset(root, "train")
+    n_log_frames = ds.win.max() + 1
+    assert 0 < len(ds.cf_win) and ds.cf_win.shape[1] == D.WINDOW
+    assert (ds.cf_win[:, D.K + 1:] >= n_log_frames).all()       # futures are appended frames
+    assert np.allclose(ds.cf_poses[:, D.K], 0.0)
+    assert np.allclose(D.actions_from_poses(ds.cf_poses), ds.cf_actions)
+    for j in (0, len(ds.cf_win) - 1):
+        i = int(np.flatnonzero((ds.win[:, :D.K + 1] == ds.cf_win[j, :D.K + 1]).all(1))[0])
+        assert np.allclose(ds.cf_poses[j, :D.K + 1], ds.poses[i, :D.K + 1])   # the logged history
+        for k in (0, D.F - 1):
+            fresh = ds.render(i, ds.cf_poses[j, D.K + 1 + k][None], k + 1)[0]
+            assert np.array_equal(fresh, ds.frames[ds.cf_win[j, D.K + 1 + k]])
+    # the counterfactual settings are part of the hash only when counterfactuals are on
+    assert D.DataConfig(counterfactual_explore=0.1).settings_hash() == D.DataConfig().settings_hash()
+    assert cfg.settings_hash() != D.DataConfig(**{**cfg.__dict__, "counterfactual_explore": 0.1}).settings_hash()
+
+
 def test_camera_geometry():
     cam = D.Camera(D.CameraConfig(supersample=1))
     uv, z = cam.project(np.array([[d, 0.0, 0.0] for d in (5.0, 10.0, 20.0, 40.0, 80.0)]))

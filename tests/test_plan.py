@@ -83,9 +83,28 @@ def test_plan_script_end_to_end(tiny_data, tiny_ckpt, tmp_path):
     assert res["vocab"] == 16 and "pose oracle" in res["baselines"]
     assert res["baselines"]["pose oracle"]["fde"] <= res["fde"] + 1e-9      # the vocabulary's best FDE
     assert any(f.startswith("plan_viz_") for f in os.listdir(os.path.dirname(tiny_ckpt)))
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "plan.py"), "--ckpt", tiny_ckpt, "--data", tiny_data,
+                        "--vocab", "16", "--distance-sweep", "2"], capture_output=True, text=True, cwd=ROOT,
+                       env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert r.returncode == 0 and "mean |argmin s - 1|: learned" in r.stdout, r.stderr[-2000:]
     for bad, msg in ((["--vocab", "100000"], "larger than the vocabulary"), (["--vocab", "0"], "positive integer"),
                      (["--ckpt", str(tmp_path / "none.pt")], "does not exist")):
         args = ["--ckpt", tiny_ckpt, "--data", tiny_data] + bad
         r = subprocess.run([sys.executable, os.path.join(ROOT, "plan.py")] + args, capture_output=True, text=True,
                            cwd=ROOT)
         assert r.returncode != 0 and msg in r.stderr, (bad, r.stderr[-500:])
+
+
+def test_rank_corr_and_distance_sweep(tiny_data):
+    a = np.array([3.0, 1.0, 2.0, 5.0])
+    assert np.isclose(P.rank_corr(a, 10 * a + 1), 1.0) and np.isclose(P.rank_corr(a, -a), -1.0)
+    # the perfect world model's cost of the true path (s = 1) is exactly 0: the render at the true
+    # final pose IS the goal frame, so its argmin is s = 1 in every scene
+    torch.manual_seed(0)
+    m = WorldModel(ModelConfig(enc_dim=32, enc_depth=1, enc_heads=2, pred_dim=32, pred_depth=1, pred_heads=2)).eval()
+    ds = D.Dataset(tiny_data, "test")
+    far = [i for i in range(len(ds)) if np.linalg.norm(ds.poses[i, -1, :2]) > 10.0][:3]
+    r = P.distance_sweep(m, ds, far, torch.autocast("cpu", enabled=False))
+    assert r["scenes"] == len(far) > 0
+    assert r["argmin_err_perfect"] == 0.0 and r["perfect"][r["scales"].index(1.0)] == 0.0
+    assert max(r["learned"]) <= 1.0 + 1e-6 and len(r["learned"]) == len(r["scales"])

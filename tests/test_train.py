@@ -86,6 +86,19 @@ def history(out, run):
     return torch.load(os.path.join(out, run, "ckpt.pt"), weights_only=False)
 
 
+def test_batch_offsets_slide_along_the_window(tiny_data):
+    """A sample taken `off` frames into a logged window is the window that starts `off` frames
+    later in the same log (what the counterfactual windows' offsets 1..F-1 rely on)."""
+    import data as D
+    ds = D.Dataset(tiny_data, "train", load_frames=False)
+    feats = torch.arange(ds.win.max() + 1).float()[:, None, None, None]     # frame index as "feature"
+    w = np.flatnonzero(ds.log_id[:-5] == ds.log_id[5:])[:7]                # windows with 5 successors
+    for off in (0, 1, 5):
+        a = TR.make_batch(ds, feats, w, K + 2, "cpu", "ad-e2e-jepa", np.full(len(w), off))
+        b = TR.make_batch(ds, feats, w + off, K + 2, "cpu", "ad-e2e-jepa")
+        assert torch.equal(a["x"], b["x"]) and torch.allclose(a["a"], b["a"], atol=1e-9)
+
+
 def test_short_run_lowers_loss(tiny_data, tmp_path):
     out = str(tmp_path)
     run_train(tiny_data, out, "--max-steps", "30", "--name", "r", "--lr", "3e-3")
