@@ -1,7 +1,7 @@
 """
 pretrain.py -- optional LeJEPA-style self-supervised pretraining of the encoder on toy frames.
 
-  python pretrain.py                                   # ~5 min on 2 cores -> out/encoder_lejepa/encoder.pt
+  python pretrain.py                                   # ~2.5 min on 2 cores -> out/encoder_lejepa/encoder.pt
   python train.py --encoder out/encoder_lejepa/encoder.pt
 
 The paper freezes a DINOv3 ViT pretrained on web images. None can be downloaded here, so the
@@ -16,7 +16,7 @@ with lam = 0.05: the views of one frame agree (prediction term: every view predi
 mean), and SIGReg keeps the embeddings an isotropic Gaussian, so they cannot agree by collapsing.
 No stop-gradient, no teacher. Only the encoder is kept; the head is thrown away, as in LeJEPA.
 Whether it helps planning is measured in the README (Findings); the random encoder stays the
-default unless it does.
+default unless it does (it did not: README "Findings").
 """
 import argparse
 import math

@@ -5,9 +5,11 @@
 #
 #   bash reproduce.sh              # SEEDS=3 by default; SEEDS=1 bash reproduce.sh for a quick pass
 #
-# Estimated wall time on 2 CPU cores (from the per-run times in README): ~4 h with SEEDS=3; the
-# dense variants (jepa-wm, dino-wm) dominate planning, so they plan on PLAN_DENSE scenes only,
-# as the paper evaluates DINO-WM / JEPA-WM on a 100-scene subset.
+# Wall time on 2 CPU cores: not measured end to end. Per seed: ~12 min per single-step
+# ad-e2e-jepa run (4500 steps), ~20 min for --rollout, ~8 min per 660-scene plan, and the dense
+# variants (jepa-wm, dino-wm: 16x the tokens) several times more per training step; expect many
+# hours with SEEDS=3. The dense variants also dominate planning, so they plan on PLAN_DENSE
+# scenes only, as the paper evaluates DINO-WM / JEPA-WM on a 100-scene subset.
 set -euo pipefail
 cd "$(dirname "$0")"
 SEEDS=${SEEDS:-3}

@@ -260,7 +260,7 @@ def parse_args(argv=None):
     ap.add_argument("--tiny-data", action="store_true", help="build/use the tiny dataset (tests)")
     ap.add_argument("--out", default="out", help="runs folder; the run goes to OUT/<name>")
     ap.add_argument("--name", default=None, help="run name: the run goes to OUT/NAME (default: from the model and flags)")
-    ap.add_argument("--max-steps", type=int, default=None, help="optimizer steps (default 1500, rollout 1000)")
+    ap.add_argument("--max-steps", type=int, default=None, help="optimizer steps (default 4500, rollout 1000; see the README's planning-vs-budget table)")
     ap.add_argument("--batch-size", type=int, default=None,
                     help="global batch, split across DDP ranks (default 64, rollout 32)")
     ap.add_argument("--lr", type=float, default=None, help="peak LR (default 1e-3 * sqrt(batch/64))")
@@ -315,7 +315,7 @@ if __name__ == "__main__":
     if args.batch_size % world:
         sys.exit(f"error: --batch-size {args.batch_size} is not divisible by the {world} processes")
     cfg = dict(model=args.model, rollout=args.rollout, sigreg_weight=0.0 if args.no_sigreg else args.sigreg_weight,
-               batch_size=args.batch_size, max_steps=args.max_steps or (1000 if args.rollout else 1500),
+               batch_size=args.batch_size, max_steps=args.max_steps or (1000 if args.rollout else 4500),
                lr=args.lr or 1e-3 * math.sqrt(args.batch_size / 64), warmup_steps=args.warmup_steps,
                weight_decay=args.weight_decay, grad_clip=args.grad_clip, seed=args.seed,
                sigreg_directions=args.sigreg_directions, counterfactual=args.counterfactual,
