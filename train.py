@@ -310,6 +310,9 @@ if __name__ == "__main__":
         sys.exit(f"error: unknown --model {args.model!r}: choose ad-e2e-jepa, jepa-wm, dino-wm or lewm")
     if args.no_sigreg and args.model in ("jepa-wm", "dino-wm"):
         sys.exit(f"error: --no-sigreg conflicts with --model {args.model}, which has no SIGReg term to drop")
+    if args.target_grad and args.model != "ad-e2e-jepa":
+        sys.exit(f"error: --target-grad conflicts with --model {args.model}: only ad-e2e-jepa has a stop-gradient "
+                 f"on its targets (lewm has none, jepa-wm / dino-wm targets are frozen features)")
     if args.batch_size is None:                 # a rollout sample costs ~8x a single-step one
         args.batch_size = 32 if args.rollout else 64
     if args.batch_size % world:
@@ -347,7 +350,7 @@ if __name__ == "__main__":
         # into the training pool. Not in the paper: an ablated option (README "Counterfactuals").
         if not len(train_ds.cf_win):
             sys.exit(f"error: --counterfactual, but {args.data} has no counterfactual windows: build them with "
-                     f"`python data.py --out {args.data} --counterfactual 0.25`")
+                     f"`python data.py --out {args.data} --counterfactual 0.5`")
         n_log = len(train_ds.win)
         train_ds.win = np.concatenate([train_ds.win, train_ds.cf_win])
         train_ds.actions = np.concatenate([train_ds.actions, train_ds.cf_actions])

@@ -137,6 +137,12 @@ def test_bad_flags(tiny_data, tmp_path):
     r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--model", "jepa-wm", "--no-sigreg",
                         "--data", tiny_data], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode != 0 and "conflicts" in r.stderr
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--model", "lewm", "--target-grad",
+                        "--data", tiny_data], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode != 0 and "--target-grad conflicts" in r.stderr
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--encoder", str(tmp_path / "none.pt"),
+                        "--data", tiny_data, "--out", str(tmp_path)], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode != 0 and "cannot load an encoder" in r.stderr
     r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--resume", "--data", tiny_data,
                         "--out", str(tmp_path)], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode != 0 and "no checkpoint" in r.stderr
