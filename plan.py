@@ -14,7 +14,9 @@ Then score the pick with metrics.py (EPDMS and sub-metrics), the final-pose erro
 rate of the ground truth among the candidates (Eqs. 27-28) and the planning time. Reference rows
 place the model: a perfect world model (the toy renders the true view at each candidate's final
 pose: the upper bound of ANY world model in this latent space), the pose oracle (the best the
-vocabulary allows), constant velocity and a random candidate.
+vocabulary allows), constant velocity and a random candidate. Two diagnostics say why a model
+plans as it does: the rank correlation of its costs with the perfect model's (printed with the
+perfect row), and `--distance-sweep N` (does it know how far a candidate goes?).
 """
 import argparse
 import glob
