@@ -121,6 +121,8 @@ def test_traffic_light_pixel_follows_state():
 def _tree_digest(root):
     h = hashlib.sha256()
     for dp, dn, fn in sorted(os.walk(root)):
+        if os.path.relpath(dp, root).split(os.sep)[0] == "cache":   # derived features other tests may write
+            continue
         dn.sort()
         for f in sorted(fn):
             p = os.path.join(dp, f)
