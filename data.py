@@ -899,8 +899,8 @@ def render_counterfactuals(world, log, frac, rng, log_dir, explore=0.5):
         P = relative(ego2[donor][None], ego2[donor + 1:donor + 1 + F])       # (F, 3) in the donor's frame
         if rng.random() < 0.5:
             P = P * np.array([1.0, -1.0, -1.0])                               # mirror: left <-> right
-        if rng.random() < explore:
-            P = explore_future(rng)
+        if rng.random() < explore:                                             # (the donor is drawn either way:
+            P = explore_future(rng)                                           #  one random stream for both kinds)
         pw = compose(np.broadcast_to(ego2[cur], P.shape), P)                 # world poses to render
         for k_, p in enumerate(pw):
             i = (cur + 1 + k_) * STEP

@@ -58,6 +58,19 @@ def candidate_actions(poses):
     return D.actions_from_poses(full)
 
 
+def evenly_spaced(items, n):
+    """At most n evenly spaced elements of items (all of them when n <= 0 or n >= len)."""
+    items = np.asarray(items)
+    if n <= 0 or n >= len(items):
+        return items
+    return items[np.unique(np.linspace(0, len(items) - 1, n).astype(int))]
+
+
+def scene_frames(ds, i):
+    """(K+2, H, W, 3): scene i's K+1 context frames, then its goal frame I_{t+F}."""
+    return ds.frames[ds.win[i, list(range(K + 1)) + [K + F]]]
+
+
 @torch.no_grad()
 def plan_costs(model, frames, a_hist, cand_poses, batch=256):
     """Eq. 13 for every candidate of one scene.
@@ -102,9 +115,8 @@ def distance_sweep(model, ds, scenes, autocast, scales=np.linspace(0.5, 1.5, 11)
     for i in scenes:
         gt = ds.poses[i, K + 1:]                                              # (F, 3)
         cand = np.stack([np.concatenate([gt[:, :2] * s, gt[:, 2:]], 1) for s in scales])   # (S, F, 3)
-        frames = ds.frames[ds.win[i, [0, 1, 2, 3, K + F]]]
         with autocast:
-            lc = plan_costs(model, frames, ds.actions[i, :K], cand)
+            lc = plan_costs(model, scene_frames(ds, i), ds.actions[i, :K], cand)
             pc = perfect_costs(model, ds, i, cand)
         learned.append(lc / lc.max()); perfect.append(pc / pc.max())
         best.append((scales[lc.argmin()], scales[pc.argmin()]))
@@ -220,15 +232,14 @@ if __name__ == "__main__":
     if ds.meta["settings_hash"] != ckpt["data_hash"]:
         print(f"note: planning on {data_dir} ({ds.meta['settings_hash']}), the model was trained on "
               f"{ckpt['data']} ({ckpt['data_hash']})")
-    scenes = np.arange(len(ds)) if args.scenes <= 0 else np.unique(np.linspace(0, len(ds) - 1, args.scenes).astype(int))
+    scenes = evenly_spaced(np.arange(len(ds)), args.scenes)
     variant = model.cfg.variant
     # bf16 matmuls: 2.5x faster planning on this CPU (AMX) and on GPUs; --dtype fp32 to compare.
     autocast = torch.autocast("cuda" if device.startswith("cuda") else "cpu", dtype=torch.bfloat16,
                               enabled=args.dtype == "bf16")
     if args.distance_sweep > 0:
         far = [i for i in scenes if np.linalg.norm(ds.poses[i, -1, :2]) > 10.0]
-        pick = np.array(far)[np.unique(np.linspace(0, len(far) - 1, min(args.distance_sweep, len(far))).astype(int))]
-        r = distance_sweep(model, ds, pick, autocast)
+        r = distance_sweep(model, ds, evenly_spaced(far, args.distance_sweep), autocast)
         print(f"distance sweep, {r['scenes']} {args.split} scenes: costs of the true path scaled by s "
               f"(normalized by the max over s, mean over scenes)")
         print("s        " + " ".join(f"{s:5.2f}" for s in r["scales"]))
@@ -243,7 +254,7 @@ if __name__ == "__main__":
     run_dir = os.path.dirname(ckpt_path)
     viz_scenes = set(scenes[np.linspace(0, len(scenes) - 1, args.viz).astype(int)]) if args.viz else set()
     for n, i in enumerate(scenes):
-        frames = ds.frames[ds.win[i, [0, 1, 2, 3, K + F]]]                     # context + goal
+        frames = scene_frames(ds, i)                                          # context + goal
         cand = np.concatenate([vocab, ds.poses[i, K + 1:][None]])             # + ground truth (hit rate)
         t0 = time.perf_counter()
         with autocast:
@@ -274,7 +285,7 @@ if __name__ == "__main__":
     base["constant velocity"] = summarize(ds, scenes, cv)
     base["random candidate"] = summarize(ds, scenes, {i: vocab[rng.integers(len(vocab))] for i in scenes})
     if args.perfect_scenes > 0:
-        ps = scenes[np.unique(np.linspace(0, len(scenes) - 1, min(args.perfect_scenes, len(scenes))).astype(int))]
+        ps = evenly_spaced(scenes, args.perfect_scenes)
         pp, pr, rho = {}, {}, []
         for i in ps:
             cand = np.concatenate([vocab, ds.poses[i, K + 1:][None]])

@@ -160,14 +160,15 @@ def encode_frames(model, frames, device, cache_dir=None, chunk=256):
 def make_batch(ds, feats, idx, T, device, variant, off=None):
     """Windows idx (B,) -> {'x': (B, T, ...) features or frames, 'a': (B, T-1, 3) actions}.
     off (B,): the sample starts `off` frames into its window (frames win[idx, off:off+T])."""
-    off = np.zeros(len(idx), int) if off is None else np.asarray(off)
+    rows = np.asarray(idx)[:, None]                                         # (B, 1)
+    off = np.zeros(len(rows), int) if off is None else np.asarray(off)
     cols = off[:, None] + np.arange(T)                                      # (B, T) positions in the window
-    fr = ds.win[np.asarray(idx)[:, None], cols]                             # (B, T) frame indices
+    fr = ds.win[rows, cols]                                                 # (B, T) frame indices
     if variant == "lewm":
         x = torch.from_numpy(ds.frames[fr]).permute(0, 1, 4, 2, 3)          # (B, T, 3, H, W) uint8
     else:
         x = feats[torch.from_numpy(fr)]                                     # (B, T, Hp, Wp, D)
-    a = torch.from_numpy(ds.actions[np.asarray(idx)[:, None], cols[:, :-1]]).float()   # (B, T-1, 3)
+    a = torch.from_numpy(ds.actions[rows, cols[:, :-1]]).float()            # (B, T-1, 3)
     return {"x": x.to(device), "a": a.to(device)}
 
 
