@@ -1313,6 +1313,8 @@ def main(argv=None):
     ap.add_argument("--width", type=int, default=None, help="camera image width (default 128)")
     ap.add_argument("--vocab-size", type=int, default=None, help="k-means anchors (default 8192; tiny: 64)")
     ap.add_argument("--bench", action="store_true", help="print simulation and rendering throughput, build nothing")
+    ap.add_argument("--train-maps", type=int, default=None,
+                    help="training maps (default 24); val and test keep their maps, so runs compare")
     ap.add_argument("--counterfactual", type=float, default=None,
                     help="fraction of training windows that also get a counterfactual future (default 0)")
     args = ap.parse_args(argv)
@@ -1324,6 +1326,10 @@ def main(argv=None):
         cfg.camera = CameraConfig(height=args.height or cfg.camera.height, width=args.width or cfg.camera.width)
     if args.vocab_size is not None:
         cfg.vocab_size = args.vocab_size
+    if args.train_maps is not None:
+        if args.train_maps < 1:
+            sys.exit(f"error: --train-maps {args.train_maps} must be a positive number of maps")
+        cfg.train_maps = args.train_maps
     if args.counterfactual is not None:
         if not 0.0 <= args.counterfactual <= 1.0:
             sys.exit(f"error: --counterfactual {args.counterfactual} must be a fraction in [0, 1]")

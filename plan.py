@@ -306,6 +306,7 @@ if __name__ == "__main__":
     table([(variant + (" + rollout" if ckpt["config"]["rollout"] else ""), results)] + list(base.items()),
           f"zero-shot planning, {args.split} split, {len(vocab)} candidates ({device})")
     path = args.json or os.path.join(run_dir, f"plan_vocab{len(vocab)}_{args.split}.json")
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     tmp = path + ".tmp"
     with open(tmp, "w") as fh:
         json.dump(results, fh, indent=1)

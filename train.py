@@ -2,7 +2,9 @@
 train.py -- train an action-conditioned JEPA world model on the toy driving logs.
 
   python train.py                    # AD-E2E-JEPA, single-step loss (Eq. 11)
-  python train.py --rollout          # + teacher-forcing and rollout losses (Eq. 12, App. Eqs. 15-23)
+  python train.py --rollout          # single-step warm start, then the teacher-forcing and
+                                     # rollout losses (Eq. 12, App. Eqs. 15-23)
+  python train.py --rollout --warm-steps 0   # the rollout loss from the first step
   python train.py --model jepa-wm    # the paper's baselines: jepa-wm, dino-wm, lewm
   python train.py --no-sigreg        # the ablation the paper does not show (lambda = 0)
   torchrun --nproc_per_node=2 train.py --rollout   # data-parallel, as in nanoGPT
@@ -247,11 +249,17 @@ def parse_args(argv=None):
     ap = argparse.ArgumentParser(description="Train an AD-E2E-JEPA world model (or a baseline) on the toy world.")
     ap.add_argument("--model", default="ad-e2e-jepa", help="ad-e2e-jepa | jepa-wm | dino-wm | lewm")
     ap.add_argument("--rollout", action="store_true", help="Eq. 12: teacher forcing over F windows + rollout losses")
+    ap.add_argument("--warm-steps", type=int, default=None,
+                    help="with --rollout: single-step steps (batch 64, peak LR 1e-3, the default's recipe) before "
+                         "the rollout phase; default 4500, 0 = rollout loss from the first step (README Training)")
     ap.add_argument("--no-sigreg", action="store_true", help="ablation: lambda = 0")
     ap.add_argument("--counterfactual", action="store_true",
                     help="also train on the dataset's counterfactual windows (not in the paper; see README)")
     ap.add_argument("--encoder", default=None,
                     help="frozen encoder weights from pretrain.py (default: the fixed-seed random ViT)")
+    ap.add_argument("--init", default=None,
+                    help="start from another run's weights (e.g. fine-tune a single-step model with --rollout); "
+                         "fresh optimizer and schedule")
     ap.add_argument("--target-grad", action="store_true",
                     help="no stop-gradient on the ad-e2e-jepa targets (not in the paper; see README Findings)")
     ap.add_argument("--sigreg-weight", type=float, default=0.09, help="lambda of Eqs. 11-12 (paper: 0.09)")
@@ -261,7 +269,9 @@ def parse_args(argv=None):
     ap.add_argument("--tiny-data", action="store_true", help="build/use the tiny dataset (tests)")
     ap.add_argument("--out", default="out", help="runs folder; the run goes to OUT/<name>")
     ap.add_argument("--name", default=None, help="run name: the run goes to OUT/NAME (default: from the model and flags)")
-    ap.add_argument("--max-steps", type=int, default=None, help="optimizer steps (default 4500, rollout 1000; see the README's planning-vs-budget table)")
+    ap.add_argument("--max-steps", type=int, default=None,
+                    help="optimizer steps (default 4500; --rollout: 500 after the warm start, 1000 with "
+                         "--warm-steps 0; see the README's planning-vs-budget table)")
     ap.add_argument("--batch-size", type=int, default=None,
                     help="global batch, split across DDP ranks (default 64, rollout 32)")
     ap.add_argument("--lr", type=float, default=None, help="peak LR (default 1e-3 * sqrt(batch/64))")
@@ -318,12 +328,29 @@ if __name__ == "__main__":
         args.batch_size = 32 if args.rollout else 64
     if args.batch_size % world:
         sys.exit(f"error: --batch-size {args.batch_size} is not divisible by the {world} processes")
+    # The rollout recipe on a CPU budget: WARM_STEPS single-step steps (exactly `python train.py`
+    # with the default settings), then a fresh optimizer and LR schedule for the rollout phase
+    # (--max-steps, --lr, --batch-size). Measured: in the same ~20 min it plans far better than
+    # the rollout loss from scratch (README Findings). --init (another run's weights) replaces it.
+    if args.warm_steps is not None and args.warm_steps < 0:
+        sys.exit(f"error: --warm-steps {args.warm_steps} must be >= 0")
+    if args.warm_steps and not args.rollout:
+        sys.exit("error: --warm-steps is the single-step phase before --rollout's: add --rollout or drop it")
+    if args.warm_steps and args.init:
+        sys.exit("error: --warm-steps and --init conflict: --init already starts from trained weights "
+                 "(pass --warm-steps 0)")
+    warm = 0 if (not args.rollout or args.init) else (4500 if args.warm_steps is None else args.warm_steps)
     cfg = dict(model=args.model, rollout=args.rollout, sigreg_weight=0.0 if args.no_sigreg else args.sigreg_weight,
-               batch_size=args.batch_size, max_steps=args.max_steps or (1000 if args.rollout else 4500),
-               lr=args.lr or 1e-3 * math.sqrt(args.batch_size / 64), warmup_steps=args.warmup_steps,
+               batch_size=args.batch_size,
+               max_steps=args.max_steps or ((500 if warm else 1000) if args.rollout else 4500),
+               lr=args.lr or (3e-4 if warm else 1e-3 * math.sqrt(args.batch_size / 64)), warmup_steps=args.warmup_steps,
                weight_decay=args.weight_decay, grad_clip=args.grad_clip, seed=args.seed,
                sigreg_directions=args.sigreg_directions, counterfactual=args.counterfactual,
-               target_grad=args.target_grad, encoder=args.encoder)
+               target_grad=args.target_grad, encoder=args.encoder, init=args.init, warm_steps=warm)
+    # The warm-start phase's settings: the single-step default's (no-op when warm_steps = 0).
+    cfg_warm = dict(cfg, rollout=False, batch_size=64, max_steps=warm, lr=1e-3, warmup_steps=100)
+    if warm and 64 % world:
+        sys.exit(f"error: the warm-start phase's batch 64 is not divisible by the {world} processes")
     run = args.name or (args.model + ("-rollout" if args.rollout else "") + ("-nosigreg" if args.no_sigreg else "")
                        + ("-cf" if args.counterfactual else ""))
     run_dir = os.path.join(args.out, run)
@@ -356,16 +383,19 @@ if __name__ == "__main__":
         train_ds.win = np.concatenate([train_ds.win, train_ds.cf_win])
         train_ds.actions = np.concatenate([train_ds.actions, train_ds.cf_actions])
     T = K + 1 + F if args.rollout else K + 2                # frames per training window
+    T_warm = K + 2                                          # ... in the warm-start phase
     # The training samples: (window, offset) pairs, a sample being frames win[w, off:off+T].
     # A logged window is used from its start (logged windows already start at every frame of a
     # log). A counterfactual window with the single-step loss is used at every offset 0..F-1,
     # so each frame of its rendered future is a target once, from a context that is partly
     # counterfactual itself (the states a planner's rollout visits).
-    pool_w, pool_off = np.arange(len(train_ds)), np.zeros(len(train_ds), int)
-    if args.counterfactual and not args.rollout:
+    def sample_pool(single_step):
+        if not (args.counterfactual and single_step):
+            return np.arange(len(train_ds)), np.zeros(len(train_ds), int)
         cf = np.arange(n_log, len(train_ds))
-        pool_w = np.concatenate([np.arange(n_log), np.repeat(cf, F)])
-        pool_off = np.concatenate([np.zeros(n_log, int), np.tile(np.arange(F), len(cf))])
+        return (np.concatenate([np.arange(n_log), np.repeat(cf, F)]),
+                np.concatenate([np.zeros(n_log, int), np.tile(np.arange(F), len(cf))]))
+    pool_w, pool_off = sample_pool(not args.rollout)
     print0(f"data {args.data} ({data_hash}): {len(pool_w)} train samples / {len(val_ds)} val windows, {T} frames each")
 
     # --- model -----------------------------------------------------------------------------
@@ -380,13 +410,34 @@ if __name__ == "__main__":
         if not os.path.exists(ckpt_path):
             sys.exit(f"error: --resume but no checkpoint at {ckpt_path}: drop --resume or pass the right --name/--out")
         ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        for k in ("model", "rollout", "sigreg_weight", "batch_size", "max_steps", "lr", "seed", "encoder"):
+        for k in ("model", "rollout", "sigreg_weight", "batch_size", "max_steps", "lr", "seed", "encoder", "init",
+                  "warm_steps"):
             if ckpt["config"].get(k) != cfg[k]:
                 sys.exit(f"error: --resume with {k}={cfg[k]!r} but the checkpoint was made with {k}="
                          f"{ckpt['config'].get(k)!r}: use the same flags, or a new --name")
         if ckpt["data_hash"] != data_hash:
             sys.exit(f"error: checkpoint was trained on data {ckpt['data_hash']}, {args.data} is {data_hash}")
         mcfg = ModelConfig(**ckpt["model_config"])
+    init = None
+    if args.init and ckpt is None:
+        # Fine-tuning: every weight (encoder, projector, predictor, action statistics) from another
+        # run, trained on the same data; optimizer, step and LR schedule start afresh. The typical
+        # use: a cheap single-step model, then a short --rollout phase (README Findings).
+        if args.encoder:
+            sys.exit("error: --init and --encoder conflict: the --init checkpoint already carries its encoder")
+        try:
+            init = torch.load(args.init, map_location="cpu", weights_only=False)
+            init_model, init_mcfg, init_hash = init["config"]["model"], init["model_config"], init["data_hash"]
+        except (OSError, KeyError, RuntimeError, EOFError) as e:
+            sys.exit(f"error: cannot load --init {args.init} ({e.__class__.__name__}: {str(e)[:200]}); "
+                     f"give the ckpt.pt of a train.py run")
+        if init_model != args.model:
+            sys.exit(f"error: --init {args.init} is a {init_model} model, this run is --model {args.model}: "
+                     f"pass --model {init_model}")
+        if init_hash != data_hash:
+            sys.exit(f"error: --init {args.init} was trained on data {init_hash}, {args.data} is {data_hash}: "
+                     f"fine-tune on the data it was trained on (its action statistics come with it)")
+        mcfg = ModelConfig(**init_mcfg)
     model = WorldModel(mcfg).to(device)
     if args.encoder:
         # A pretrained encoder (pretrain.py) replaces the random one; it stays frozen. Its weights
@@ -405,8 +456,13 @@ if __name__ == "__main__":
     params = [p for p in model.parameters() if p.requires_grad]
     decay = [p for p in params if p.dim() >= 2]
     no_decay = [p for p in params if p.dim() < 2]
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg["weight_decay"]},
-                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg["lr"], betas=(0.9, 0.95))
+    def make_optimizer():
+        return torch.optim.AdamW([{"params": decay, "weight_decay": cfg["weight_decay"]},
+                                  {"params": no_decay, "weight_decay": 0.0}], lr=cfg["lr"], betas=(0.9, 0.95))
+    opt = make_optimizer()
+    if init is not None:
+        model.load_state_dict(init["model"])
+        print0(f"initialized from {args.init} (step {init['step']})")
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
@@ -414,7 +470,7 @@ if __name__ == "__main__":
         print0(f"resumed {ckpt_path} at step {start_step}")
     raw_model = model
     sigreg = SIGReg(num_directions=args.sigreg_directions).to(device)
-    objective = Objective(model, cfg, sigreg)
+    objective = core = Objective(model, cfg, sigreg)  # core.cfg is switched per phase
     if args.compile:
         objective = torch.compile(objective)
     if ddp:
@@ -439,9 +495,14 @@ if __name__ == "__main__":
 
     # --- training loop ---------------------------------------------------------------------
     os.makedirs(run_dir, exist_ok=True) if master else None
-    local_bs = cfg["batch_size"] // world
-    val_gen = np.random.default_rng(12345)
-    val_idx = [val_gen.integers(0, len(val_ds), size=cfg["batch_size"]) for _ in range(4)]
+    def phase_setup(warm_phase):
+        """The settings of the phase a step belongs to: (cfg, frames per window, sample pool,
+        per-rank batch, fixed validation batches)."""
+        c = cfg_warm if warm_phase else cfg
+        val_gen = np.random.default_rng(12345)
+        return (c, T_warm if warm_phase else T, *(sample_pool(True) if warm_phase else (pool_w, pool_off)),
+                c["batch_size"] // world,
+                [val_gen.integers(0, len(val_ds), size=c["batch_size"]) for _ in range(4)])
 
     def evaluate():
         """Loss on 4 fixed validation batches (each rank takes its slice of the global batch;
@@ -450,7 +511,7 @@ if __name__ == "__main__":
         losses = []
         with torch.no_grad(), autocast:
             for vi in val_idx:
-                b = make_batch(val_ds, val_feats, vi[rank * local_bs:(rank + 1) * local_bs], T, device, args.model)
+                b = make_batch(val_ds, val_feats, vi[rank * local_bs:(rank + 1) * local_bs], T_p, device, args.model)
                 losses.append(objective(b, torch.Generator(device=device).manual_seed(7))[1]["loss"])
         model.train()
         v = torch.tensor(float(np.mean(losses)))
@@ -465,15 +526,26 @@ if __name__ == "__main__":
 
     model.train()
     t_last, last_good = time.time(), start_step
-    for step in range(start_step, cfg["max_steps"]):
+    total = warm + cfg["max_steps"]
+    for step in range(start_step, total):
+        # Phase: the single-step warm start (steps < warm), then the main phase, which starts
+        # with a fresh optimizer and counts its own steps (s), so that its batches, SIGReg
+        # directions and LR schedule are exactly those of a separate run started with --init
+        # from the warm-start model (tested).
+        if step == start_step or step == warm:
+            c_p, T_p, pw, po, local_bs, val_idx = phase_setup(step < warm)
+            core.cfg = c_p
+            if step == warm and warm > 0:       # also when resuming from the checkpoint at step warm
+                opt = make_optimizer()
+        s = step - warm if step >= warm else step
         # Every step's randomness (batch, SIGReg directions) comes from generators seeded by
         # (seed, step): resuming reproduces an uninterrupted run exactly, and every DDP rank
         # draws the same global batch and directions (each rank then takes its slice).
-        g = np.random.default_rng([cfg["seed"], step])
-        pick = g.integers(0, len(pool_w), size=cfg["batch_size"])[rank * local_bs:(rank + 1) * local_bs]
-        batch = make_batch(train_ds, train_feats, pool_w[pick], T, device, args.model, pool_off[pick])
-        step_gen = torch.Generator(device=device).manual_seed(cfg["seed"] * 1_000_003 + step)
-        lr = lr_at(step, cfg)
+        g = np.random.default_rng([cfg["seed"], s])
+        pick = g.integers(0, len(pw), size=c_p["batch_size"])[rank * local_bs:(rank + 1) * local_bs]
+        batch = make_batch(train_ds, train_feats, pw[pick], T_p, device, args.model, po[pick])
+        step_gen = torch.Generator(device=device).manual_seed(cfg["seed"] * 1_000_003 + s)
+        lr = lr_at(s, c_p)
         for group in opt.param_groups:
             group["lr"] = lr
         with autocast:
@@ -487,13 +559,13 @@ if __name__ == "__main__":
         if cfg["grad_clip"] > 0:
             torch.nn.utils.clip_grad_norm_(params, cfg["grad_clip"])
         opt.step()
-        rec = {"step": step + 1, "lr": lr, **terms}
+        rec = {"step": step + 1, "lr": lr, "phase": "warm" if step < warm else "main", **terms}
         if (step + 1) % args.log_interval == 0 or step == start_step:
             dt = (time.time() - t_last) / (args.log_interval if step > start_step else 1)
             t_last = time.time()
             print0(f"step {step + 1:5d} | " + " ".join(f"{k} {v:.4f}" for k, v in terms.items()) +
-                   f" | lr {lr:.2e} | {dt * 1e3:.0f} ms/step {cfg['batch_size'] / dt:.0f} samples/s")
-        if (step + 1) % args.eval_interval == 0 or step + 1 == cfg["max_steps"]:
+                   f" | lr {lr:.2e} | {dt * 1e3:.0f} ms/step {c_p['batch_size'] / dt:.0f} samples/s")
+        if (step + 1) % args.eval_interval == 0 or step + 1 in (warm, total):
             rec["val_loss"] = evaluate()
             rec.update(latent_stats(raw_model, val_ds, val_feats, device, args.model))
             rec.update(action_ranking(raw_model, val_ds, val_feats, device, args.model))
@@ -502,7 +574,7 @@ if __name__ == "__main__":
                    f" | action ranking hit@1/5 {rec['act_hit1']:.0f}/{rec['act_hit5']:.0f} %")
         history.append(rec)
         stop_now = args.stop_at_step is not None and step + 1 == args.stop_at_step
-        if master and ((step + 1) % args.eval_interval == 0 or step + 1 == cfg["max_steps"] or stop_now):
+        if master and ((step + 1) % args.eval_interval == 0 or step + 1 in (warm, total) or stop_now):
             checkpoint(step + 1)
             last_good = step + 1
         if stop_now:

@@ -197,3 +197,14 @@ def test_tiny_cli_builds_and_loads(tmp_path):
     r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "--out", str(tmp_path / "no" / "such")],
                        capture_output=True, text=True, cwd=ROOT)
     assert r.returncode != 0 and "does not exist" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    # --train-maps adds training maps and leaves the val/test maps as they were (runs compare).
+    more = str(tmp_path / "cli3")
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "--tiny", "--out", more, "--train-maps", "3"],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    a, b = D.Dataset(out, "train", load_frames=False), D.Dataset(more, "train", load_frames=False)
+    assert len(b.logs) == 3 * len(a.logs) // 2
+    assert np.array_equal(D.Dataset(more, "test").frames, ds.frames)
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "--tiny", "--out", more, "--train-maps", "0"],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode != 0 and "--train-maps 0" in r.stderr

@@ -110,7 +110,7 @@ def test_short_run_lowers_loss(tiny_data, tmp_path):
 
 def test_resume_equals_uninterrupted(tiny_data, tmp_path):
     out = str(tmp_path)
-    args = ["--max-steps", "12", "--rollout", "--lr", "2e-3"]
+    args = ["--max-steps", "12", "--rollout", "--warm-steps", "0", "--lr", "2e-3"]
     run_train(tiny_data, out, *args, "--name", "full")
     run_train(tiny_data, out, *args, "--name", "cut", "--stop-at-step", "7")
     run_train(tiny_data, out, *args, "--name", "cut", "--resume")
@@ -118,6 +118,26 @@ def test_resume_equals_uninterrupted(tiny_data, tmp_path):
     assert [x["loss"] for x in a["history"]] == [x["loss"] for x in b["history"]]
     for k, v in a["model"].items():
         assert torch.equal(v, b["model"][k]), k
+
+
+def test_warm_start_equals_init_chain_and_resumes(tiny_data, tmp_path):
+    """--rollout's warm start (single-step phase, then a fresh optimizer and schedule) equals
+    a single-step run followed by a separate --rollout --init run, and a run cut exactly at the
+    phase boundary resumes to the same weights."""
+    out = str(tmp_path)
+    both = ["--rollout", "--warm-steps", "3", "--max-steps", "4"]
+    run_train(tiny_data, out, *both, "--name", "both")
+    run_train(tiny_data, out, *both, "--name", "cut", "--stop-at-step", "3")
+    run_train(tiny_data, out, *both, "--name", "cut", "--resume")
+    run_train(tiny_data, out, "--max-steps", "3", "--batch-size", "64", "--lr", "1e-3", "--warmup-steps", "100",
+              "--name", "single")
+    run_train(tiny_data, out, "--rollout", "--max-steps", "4", "--lr", "3e-4", "--name", "chained",
+              "--init", os.path.join(out, "single", "ckpt.pt"))
+    a, b, c = history(out, "both"), history(out, "cut"), history(out, "chained")
+    assert [x["phase"] for x in a["history"]] == ["warm"] * 3 + ["main"] * 4 and a["step"] == 7
+    assert [x["loss"] for x in a["history"][3:]] == [x["loss"] for x in c["history"]]
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]) and torch.equal(v, c["model"][k]), k
 
 
 def test_two_processes_match_one(tiny_data, tmp_path):
@@ -128,6 +148,26 @@ def test_two_processes_match_one(tiny_data, tmp_path):
     a, b = history(out, "one")["model"], history(out, "two")["model"]
     for k, v in a.items():
         assert torch.allclose(v, b[k], atol=2e-5, rtol=1e-4), k
+
+
+def test_init_starts_from_another_runs_weights(tiny_data, tmp_path):
+    # A run with --init and a vanishing LR ends where the other run ended; the same run
+    # without --init starts from fresh weights (different); a mismatched model is refused.
+    out = str(tmp_path)
+    run_train(tiny_data, out, "--max-steps", "4", "--name", "a", "--lr", "3e-3")
+    a_ckpt = os.path.join(out, "a", "ckpt.pt")
+    run_train(tiny_data, out, "--max-steps", "2", "--rollout", "--name", "b", "--lr", "1e-12", "--init", a_ckpt)
+    run_train(tiny_data, out, "--max-steps", "2", "--rollout", "--warm-steps", "0", "--name", "c", "--lr", "1e-12")
+    a, b, c = (history(out, n)["model"] for n in "abc")
+    key = "predictor.out_proj.weight"
+    assert torch.allclose(a[key], b[key], atol=1e-8) and not torch.allclose(a[key], c[key], atol=1e-3)
+    assert history(out, "b")["config"]["init"] == a_ckpt
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--model", "lewm", "--init", a_ckpt,
+                        "--data", tiny_data, "--out", out, "--name", "d"], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode != 0 and "pass --model ad-e2e-jepa" in r.stderr
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--warm-steps", "5", "--data", tiny_data,
+                        "--out", out, "--name", "e"], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode != 0 and "add --rollout" in r.stderr
 
 
 def test_bad_flags(tiny_data, tmp_path):
