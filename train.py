@@ -383,7 +383,6 @@ if __name__ == "__main__":
         train_ds.win = np.concatenate([train_ds.win, train_ds.cf_win])
         train_ds.actions = np.concatenate([train_ds.actions, train_ds.cf_actions])
     T = K + 1 + F if args.rollout else K + 2                # frames per training window
-    T_warm = K + 2                                          # ... in the warm-start phase
     # The training samples: (window, offset) pairs, a sample being frames win[w, off:off+T].
     # A logged window is used from its start (logged windows already start at every frame of a
     # log). A counterfactual window with the single-step loss is used at every offset 0..F-1,
@@ -500,7 +499,7 @@ if __name__ == "__main__":
         per-rank batch, fixed validation batches)."""
         c = cfg_warm if warm_phase else cfg
         val_gen = np.random.default_rng(12345)
-        return (c, T_warm if warm_phase else T, *(sample_pool(True) if warm_phase else (pool_w, pool_off)),
+        return (c, K + 1 + F if c["rollout"] else K + 2, *sample_pool(not c["rollout"]),
                 c["batch_size"] // world,
                 [val_gen.integers(0, len(val_ds), size=c["batch_size"]) for _ in range(4)])
 
