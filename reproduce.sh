@@ -13,10 +13,12 @@
 #  - the MAIN rows (claims 3, 6): ad-e2e-jepa at its defaults, + rollout, and without SIGReg
 #    (500 steps: the collapse claim 6 is about shows within them), SEEDS seeds each, planned on
 #    the whole test split.
-# Wall time on 2 CPU cores, from the parts measured one by one (README): data ~3 min; matched
-# rows ~42 min training + ~17 min planning; per seed of the main rows ~12 + 7.5 + 1.5 min
-# training + ~3 x 6 min planning; candidate sweep ~12 min; transfer ~2 min per seed and arm;
-# bench ~2.5 min. SEEDS=1: ~2 h; SEEDS=3: ~3.4 h. It was not run end to end in one go.
+# Wall time on 2 CPU cores, measured (SEEDS=1, one run from a fresh clone, the dataset already
+# built; its build adds ~3 min): matched rows 52.5 min (the three dense-ish baselines' training
+# dominates); the main rows of one seed 53.6 min (training 26 min, three 660-scene plans ~9 min
+# each); the default on the matched scenes 0.5 min; candidate sweep 14.8 min; transfer 6 min;
+# bench 3.3 min; total 129 min + 0.5. SEEDS=3 adds two more seeds of the main rows and of the
+# transfer arms: ~4.1 h in all.
 set -euo pipefail
 cd "$(dirname "$0")"
 SEEDS=${SEEDS:-3}
@@ -44,6 +46,10 @@ for seed in $(seq 0 $((SEEDS - 1))); do
     python plan.py --ckpt "$OUT/$run-s$seed/ckpt.pt" --vocab 256
   done
 done
+# Table 1 at a matched budget, last row: the default on the matched rows' scenes (the same
+# training wall time as one 300-step dense run).
+python plan.py --ckpt "$OUT/ad-e2e-jepa-s0/ckpt.pt" --vocab 256 --scenes "$PLAN_DENSE" --perfect-scenes 5 \
+  --json "$OUT/ad-e2e-jepa-s0/plan_vocab256_test$PLAN_DENSE.json"
 # Table 1, lower part: more candidates for the default model (seed 0), on SWEEP_SCENES scenes.
 for n in 256 512 1024 2048 4096 8192; do
   python plan.py --ckpt "$OUT/ad-e2e-jepa-s0/ckpt.pt" --vocab "$n" --scenes "$SWEEP_SCENES" --perfect-scenes 0 \
@@ -54,35 +60,6 @@ python transfer.py --projector pretrained --ckpt "$OUT/ad-e2e-jepa-rollout-s0/ck
 python transfer.py --projector random     --ckpt "$OUT/ad-e2e-jepa-rollout-s0/ckpt.pt" --seeds "$SEEDS" --out "$OUT/transfer_random"
 python bench.py --json "$OUT/bench.json"
 
-# One results file from the JSON outputs: mean +- std over seeds per row.
-python - "$OUT" <<'EOF'
-import glob, json, os, sys
-import numpy as np
-out = sys.argv[1]
-keys = ["epdms", "epdms_dagger", "time_s", "fde", "dx", "dy", "dtheta_deg", "hit1", "hit5",
-        "nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec"]
-rows = {}
-for path in sorted(glob.glob(f"{out}/*-s*/plan_vocab*_test.json")):
-    r = json.load(open(path))
-    run = os.path.basename(os.path.dirname(path)).rsplit("-s", 1)[0]
-    rows.setdefault(f"{run} @{r['vocab']}", []).append(r)
-table = {}
-lines = ["| row | " + " | ".join(keys) + " | seeds |", "|---" * (len(keys) + 2) + "|"]
-for name, rs in rows.items():
-    cells, table[name] = [], {}
-    for k in keys:
-        v = [x[k] for x in rs if x.get(k) is not None]
-        table[name][k] = [float(np.mean(v)), float(np.std(v))] if v else None
-        cells.append(f"{np.mean(v):.1f} ± {np.std(v):.1f}" if v else "-")
-    lines.append(f"| {name} | " + " | ".join(cells) + f" | {len(rs)} |")
-for arm in ("pretrained", "random"):
-    p = f"{out}/transfer_{arm}/transfer.json"
-    if os.path.exists(p):
-        r = json.load(open(p))
-        table[f"transfer {arm}"] = r
-        lines.append(f"| transfer {arm} | EPDMS {r['epdms']:.1f} ± {r.get('std', {}).get('epdms', 0):.1f} |")
-os.makedirs("results", exist_ok=True)
-json.dump(table, open("results/results.json", "w"), indent=1)
-open("results/results.md", "w").write("\n".join(lines) + "\n")
-print("\n".join(lines))
-EOF
+# One results file (results/results.md + results/results.json), every number read from the runs'
+# JSON outputs: mean +- std over seeds per row. report.py can rebuild it at any time.
+python report.py "$OUT"

@@ -1,0 +1,257 @@
+"""
+report.py -- one results file from the runs reproduce.sh leaves in its output folder.
+
+  python report.py out/repro                # writes results/results.md and results/results.json
+  python report.py out/repro --md RESULTS.md --json RESULTS.json
+
+Nothing here trains or plans: every number is read from the JSON (and checkpoint histories) that
+train.py, plan.py, transfer.py and bench.py wrote, so the tables can be rebuilt at any time and
+say exactly what the runs measured. The folder layout it reads is reproduce.sh's:
+
+  <out>/<variant>-<steps>-s0/            the matched-budget rows (lewm, dino-wm, jepa-wm, ad-e2e-jepa)
+      train.json, plan_vocab256_test.json
+  <out>/ad-e2e-jepa-s<seed>/             the main rows, one folder a seed, each with train.json,
+  <out>/ad-e2e-jepa-rollout-s<seed>/     ckpt.pt (its history holds every evaluation) and
+  <out>/ad-e2e-jepa-nosigreg-s<seed>/    plan_vocab256_test.json (the whole test split)
+  <out>/ad-e2e-jepa-s0/plan_vocab256_test<n>.json   the default model on the matched rows' n scenes
+  <out>/ad-e2e-jepa-sweep-s0/plan_vocab<N>_test.json   the candidate sweep
+  <out>/transfer_{pretrained,random}/transfer.json     Table 3
+  <out>/bench.json                                     the speed table
+
+Where a seed ran more than once, a cell is "mean ± std" over seeds (population std, ddof 0, as
+np.std). A file that is missing is listed under "missing" rather than skipped silently.
+"""
+import argparse
+import glob
+import json
+import os
+import re
+import sys
+
+import numpy as np
+
+MAIN = (("ad-e2e-jepa", "AD-E2E-JEPA (`python train.py`: 4500 single-step steps)"),
+        ("ad-e2e-jepa-rollout", "+ rollout (`python train.py --rollout`: + 500 rollout steps)"),
+        ("ad-e2e-jepa-nosigreg", "without SIGReg (`--no-sigreg`, 500 steps)"))
+MATCHED = ("lewm", "dino-wm", "jepa-wm", "ad-e2e-jepa")
+SUB = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec")      # Table 4's column order
+REFERENCE = ("pose oracle", "constant velocity", "random candidate")
+
+
+def load(path, missing):
+    """The JSON at path, or None (and path noted in missing) when the run did not write it."""
+    if not os.path.exists(path):
+        missing.append(path)
+        return None
+    with open(path) as fh:
+        return json.load(fh)
+
+
+def stats(values):
+    """[mean, std, n] of the non-None values, or None when there are none."""
+    v = [float(x) for x in values if x is not None]
+    return [float(np.mean(v)), float(np.std(v)), len(v)] if v else None
+
+
+def cell(s, digits=1):
+    """'55.7' for one value, '55.7 ± 0.4' for several, '–' for none."""
+    if s is None:
+        return "–"
+    m, sd, n = s
+    return f"{m:.{digits}f}" if n == 1 else f"{m:.{digits}f} ± {sd:.{digits}f}"
+
+
+def md_table(header, rows):
+    return "\n".join(["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] +
+                     ["| " + " | ".join(str(c) for c in r) + " |" for r in rows])
+
+
+def seeds_of(out, run):
+    """The seeds reproduce.sh trained for one main row: <out>/<run>-s<seed>/."""
+    found = []
+    for d in glob.glob(os.path.join(out, f"{run}-s*")):
+        m = re.fullmatch(re.escape(run) + r"-s(\d+)", os.path.basename(d))
+        if m:
+            found.append(int(m.group(1)))
+    return sorted(found)
+
+
+def eval_history(run_dir):
+    """The evaluations a run logged ({step: entry}), from its checkpoint (train.json keeps only the
+    last). Needs torch only here, so the rest of the report works without it."""
+    path = os.path.join(run_dir, "ckpt.pt")
+    if not os.path.exists(path):
+        return {}
+    import torch
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    return {h["step"]: h for h in ckpt.get("history", []) if "eff_rank" in h}
+
+
+PLAN_COLS = (("epdms", 1), ("epdms_dagger", 1), ("time_s", 2), ("fde", 2), ("dx", 2), ("dy", 2),
+             ("dtheta_deg", 1), ("hit1", 1), ("hit5", 1))
+PLAN_HEAD = ["EPDMS", "EPDMS†", "time (s)", "FDE", "Δx", "Δy", "Δθ (°)", "hit@1 (%)", "hit@5 (%)"]
+
+
+def report(out):
+    missing, res, md = [], {}, [f"# Results from `{out}`\n"]
+
+    # --- Table 1 and Table 4, the main rows: mean ± std over the seeds --------------------------
+    main, ref = {}, None
+    for run, label in MAIN:
+        plans = [load(os.path.join(out, f"{run}-s{s}", "plan_vocab256_test.json"), missing) for s in seeds_of(out, run)]
+        plans = [p for p in plans if p]
+        if not plans:
+            continue
+        keys = [k for k, _ in PLAN_COLS] + list(SUB) + ["cost_rank_corr", "scenes", "goal_dist"]
+        main[run] = dict(label=label, seeds=len(plans), **{k: stats([p.get(k) for p in plans]) for k in keys})
+        if ref is None:
+            ref = plans[0]                       # reference rows: the same test scenes for every plan
+    res["table1"] = main
+    rows = [[r["label"], r["seeds"]] + [cell(r[k], d) for k, d in PLAN_COLS] for r in main.values()]
+    if ref:
+        res["table1_reference"] = ref["baselines"]
+        for name, b in ref["baselines"].items():
+            rows.append([name, "–"] + [cell(stats([b.get(k)]), d) for k, d in PLAN_COLS])
+        md += [f"## Table 1: zero-shot planning, test split ({ref['scenes']} scenes, mean goal distance "
+               f"{ref['goal_dist']:.1f} m), 256 candidates\n"]
+    md += [md_table(["method", "seeds"] + PLAN_HEAD, rows), ""]
+    corr = [f"{r['label'].split(' (')[0]} {cell(r['cost_rank_corr'], 2)}" for r in main.values()]
+    md += ["Rank correlation of the learned costs with the perfect world model's: " + "; ".join(corr) + ".\n"]
+    rows = [[r["label"]] + [cell(r[k]) for k in SUB] + [cell(r["epdms"])] for r in main.values()]
+    if ref:
+        rows += [[n] + [cell(stats([b.get(k)])) for k in SUB] + [cell(stats([b["epdms"]]))] for n, b in ref["baselines"].items()]
+    md += ["## Table 4: EPDMS sub-metrics, same runs\n", md_table(["method"] + [k.upper() for k in SUB] + ["EPDMS"], rows), ""]
+
+    # --- training: wall time and final validation of every run -----------------------------------
+    rows, res["training"] = [], {}
+    for d in sorted(glob.glob(os.path.join(out, "*-s*", "train.json"))):
+        t = load(d, missing)
+        name, f = os.path.basename(os.path.dirname(d)), t["final"]
+        res["training"][name] = f
+        rows.append([name, f["step"], f.get("wall_s", "–"), f"{f['val_loss']:.3f}", f"{f.get('copy_mse', float('nan')):.3f}",
+                     f"{f.get('act_hit1', float('nan')):.0f} / {f.get('act_hit5', float('nan')):.0f}",
+                     f"{f['eff_rank']:.1f} / {f['dim']}"])
+    md += ["## Training (final evaluation of every run)\n",
+           md_table(["run", "steps", "wall (s)", "val loss", "copy-last-frame", "action ranking hit@1/5 (%)",
+                     "effective rank / dim"], rows), ""]
+
+    # --- Table 1 at a matched budget --------------------------------------------------------------
+    rows, res["matched"] = [], {}
+    for m in MATCHED:
+        dirs = [d for d in glob.glob(os.path.join(out, f"{m}-*-s0")) if re.fullmatch(re.escape(m) + r"-\d+-s0", os.path.basename(d))]
+        for d in sorted(dirs):
+            t, p = load(os.path.join(d, "train.json"), missing), load(os.path.join(d, "plan_vocab256_test.json"), missing)
+            if not (t and p):
+                continue
+            res["matched"][os.path.basename(d)] = dict(train=t["final"], plan=p)
+            rows.append(matched_row(m, t["final"], p))
+    # the default (4500 steps, about one dense run's training wall time) on the same scenes
+    for path in sorted(glob.glob(os.path.join(out, "ad-e2e-jepa-s0", "plan_vocab256_test[0-9]*.json"))):
+        t, p = load(os.path.join(out, "ad-e2e-jepa-s0", "train.json"), missing), load(path, missing)
+        res["matched"]["ad-e2e-jepa-s0 (" + os.path.basename(path) + ")"] = dict(train=t["final"], plan=p)
+        rows.append(matched_row("ad-e2e-jepa (default)", t["final"], p))
+    if res["matched"]:
+        any_plan = next(iter(res["matched"].values()))["plan"]
+        for name in ("constant velocity", "random candidate"):
+            b = any_plan["baselines"][name]
+            rows.append([name, "–", "–", "–", "–", f"{b['epdms']:.1f}", f"{b['epdms_dagger']:.1f}", f"{b['fde']:.2f}",
+                         f"{b['dx']:.2f} / {b['dy']:.2f}", f"{b['dtheta_deg']:.1f}", "–", "–", "–"])
+        md += [f"## Table 1 at a matched budget ({any_plan['scenes']} test scenes, 256 candidates)\n",
+               md_table(["method", "steps × 64", "training wall (s)", "val loss / copy-last-frame",
+                         "action ranking hit@1/5 (%)", "EPDMS", "EPDMS†", "FDE", "Δx / Δy", "Δθ (°)", "hit@1/5 (%)",
+                         "rank corr.", "plan s / scene"], rows), ""]
+
+    # --- Table 1, lower part: more candidates ------------------------------------------------------
+    rows, res["sweep"] = [], {}
+    for path in sorted(glob.glob(os.path.join(out, "ad-e2e-jepa-sweep-s0", "plan_vocab*_test.json")),
+                       key=lambda p: int(re.search(r"vocab(\d+)", p).group(1))):
+        p = load(path, missing)
+        res["sweep"][p["vocab"]] = p
+        rows.append([p["vocab"], f"{p['epdms']:.1f}", f"{p['epdms_dagger']:.1f}", f"{p['fde']:.2f}",
+                     f"{p['hit1']:.0f} / {p['hit5']:.0f}", f"{p['time_s']:.2f}", f"{p['baselines']['pose oracle']['fde']:.2f}"])
+    if rows:
+        md += [f"## More candidates, the default model (seed 0, {p['scenes']} test scenes)\n",
+               md_table(["N", "EPDMS", "EPDMS†", "FDE (m)", "hit@1/5 (%)", "s / scene", "pose oracle FDE (m)"], rows), ""]
+
+    # --- Table 3: imitation learning on the frozen encoder ---------------------------------------
+    rows, res["transfer"] = [], {}
+    for arm in ("random", "pretrained"):
+        r = load(os.path.join(out, f"transfer_{arm}", "transfer.json"), missing)
+        if not r:
+            continue
+        res["transfer"][arm] = r
+        sd, n = r.get("std", {}), len(r["seeds"])
+        rows.append([f"{arm} projector ({n} seed{'s' if n > 1 else ''})"] +
+                    [f"{r[k]:.1f}" if r.get(k) is not None else "–" for k in SUB] +
+                    [cell([r[k], sd.get(k, 0.0), n], d) for k, d in (("epdms", 1), ("epdms_dagger", 1), ("fde", 2))] +
+                    [r.get("wall_s", "–")])
+        blind = r["baselines"].get("command-mean trajectory")
+    if rows:
+        rows.append(["command-mean trajectory (blind)"] + [f"{blind[k]:.1f}" if blind.get(k) is not None else "–" for k in SUB] +
+                    [f"{blind['epdms']:.1f}", f"{blind['epdms_dagger']:.1f}", f"{blind['fde']:.2f}", "–"])
+        md += ["## Table 3: imitation learning on the frozen encoder (test split)\n",
+               md_table(["method"] + [k.upper() for k in SUB] + ["EPDMS", "EPDMS†", "FDE", "wall (s)"], rows), ""]
+
+    # --- claim 6: SIGReg against dimensional collapse --------------------------------------------
+    rows, res["sigreg"] = [], {}
+    hist = {run: [eval_history(os.path.join(out, f"{run}-s{s}")) for s in seeds_of(out, run)]
+            for run in ("ad-e2e-jepa-nosigreg", "ad-e2e-jepa")}
+    for step in sorted(set().union(*[h.keys() for h in hist["ad-e2e-jepa-nosigreg"]])):
+        entry = {}
+        for run, hs in hist.items():
+            got = [h[step] for h in hs if step in h]
+            entry[run] = {k: stats([g[k] for g in got]) for k in ("eff_rank", "z_std", "z_std_min")} if got else None
+        res["sigreg"][step] = entry
+        dim = next(h[step]["dim"] for h in hist["ad-e2e-jepa-nosigreg"] if step in h)
+        rows.append([step] + [cell(e["eff_rank"]) + f" / {dim}" if e else "–" for e in entry.values()] +
+                    [cell(e["z_std"], 2) if e else "–" for e in entry.values()])
+    if rows:
+        md += ["## SIGReg ablation: effective rank and per-dimension std of the projected latents (val)\n",
+               md_table(["step", "eff. rank, no SIGReg", "eff. rank, SIGReg", "std, no SIGReg", "std, SIGReg"], rows), ""]
+
+    # --- speed -------------------------------------------------------------------------------------
+    b = load(os.path.join(out, "bench.json"), missing)
+    if b:
+        res["bench"] = b
+        rows = [[r["model"], r["vocab"], f"{r['time_s']:.3f}", f"{r['rollout_gflops']:.0f}", f"{100 * r['mfu']:.1f}"] for r in b["plan"]]
+        md += ["## Speed (`bench.py`)\n", md_table(["model", "N", "s / scene", "rollout GFLOP/s", "% of bf16 matmul peak"], rows), "",
+               f"Speedup over JEPA-WM: {', '.join(f'{v:.1f}x at N = {k}' for k, v in b['speedup_vs_jepa_wm'].items())}; "
+               f"matmul peak {b['matmul_gflops_float32']:.0f} GFLOP/s fp32, {b['matmul_gflops_bfloat16']:.0f} bf16; "
+               f"training step {1000 * b['train']['step_s']:.0f} ms ({b['train']['samples_per_s']:.0f} samples/s, "
+               f"{100 * b['train']['mfu_fp32']:.1f} % of the fp32 peak); peak memory {b['peak_memory_mb']:.0f} MB.\n"]
+
+    res["missing"] = missing
+    if missing:
+        md += ["## Missing\n"] + [f"- `{m}`" for m in missing] + [""]
+    return res, "\n".join(md)
+
+
+def matched_row(name, t, p):
+    return [name, t["step"], t.get("wall_s", "–"), f"{t['val_loss']:.3f} / {t['copy_mse']:.3f}",
+            f"{t['act_hit1']:.0f} / {t['act_hit5']:.0f}", f"{p['epdms']:.1f}", f"{p['epdms_dagger']:.1f}", f"{p['fde']:.2f}",
+            f"{p['dx']:.2f} / {p['dy']:.2f}", f"{p['dtheta_deg']:.1f}", f"{p['hit1']:.0f} / {p['hit5']:.0f}",
+            f"{p['cost_rank_corr']:.2f}" if p.get("cost_rank_corr") is not None else "–", f"{p['time_s']:.2f}"]
+
+
+def write_atomic(path, text):
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path + ".tmp", "w") as fh:
+        fh.write(text)
+    os.replace(path + ".tmp", path)
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description="Build results.md / results.json from a reproduce.sh output folder.")
+    ap.add_argument("out", nargs="?", default="out/repro", help="the folder reproduce.sh wrote (its OUT)")
+    ap.add_argument("--md", default="results/results.md")
+    ap.add_argument("--json", default="results/results.json")
+    args = ap.parse_args()
+    if not os.path.isdir(args.out):
+        sys.exit(f"error: {args.out} is not a folder: run `bash reproduce.sh` first, or pass the OUT it used")
+    res, md = report(args.out)
+    write_atomic(args.json, json.dumps(res, indent=1, default=str))
+    write_atomic(args.md, md)
+    print(md)
+    if res["missing"]:
+        print(f"note: {len(res['missing'])} expected file(s) missing (listed above)", file=sys.stderr)
+    print(f"wrote {args.md} and {args.json}")

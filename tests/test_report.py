@@ -1,0 +1,49 @@
+"""report.py: the results file is the runs' numbers, aggregated over seeds, with nothing made up."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+import report as R
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PLAN_KEYS = ("epdms", "epdms_dagger", "time_s", "fde", "dx", "dy", "dtheta_deg", "hit1", "hit5") + R.SUB
+
+
+def fake_plan(value, vocab=256, scenes=660):
+    """A plan JSON in plan.py's layout whose every metric equals value."""
+    row = {k: float(value) for k in PLAN_KEYS}
+    base = {name: dict(row, hit1=None, hit5=None, time_s=None) for name in R.REFERENCE}
+    base["pose oracle"]["fde"] = value / 10
+    return dict(row, cost_rank_corr=0.5, scenes=scenes, goal_dist=24.0, vocab=vocab, baselines=base)
+
+
+def write(path, obj):
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, "w") as fh:
+        json.dump(obj, fh)
+
+
+def test_main_rows_are_mean_and_std_over_seeds_and_sweep_is_ordered_by_n(tmp_path):
+    out = str(tmp_path)
+    for seed, v in ((0, 50.0), (1, 60.0), (2, 61.0)):
+        write(f"{out}/ad-e2e-jepa-s{seed}/plan_vocab256_test.json", fake_plan(v))
+    write(f"{out}/ad-e2e-jepa-rollout-s0/plan_vocab256_test.json", fake_plan(70.0))
+    for n in (2048, 256, 1024):                       # glob order is not numeric order
+        write(f"{out}/ad-e2e-jepa-sweep-s0/plan_vocab{n}_test.json", fake_plan(n / 100, vocab=n, scenes=25))
+    res, md = R.report(out)
+    m, sd, n = res["table1"]["ad-e2e-jepa"]["epdms"]
+    assert n == 3 and np.isclose(m, np.mean([50, 60, 61])) and np.isclose(sd, np.std([50, 60, 61]))
+    assert f"{np.mean([50, 60, 61]):.1f} ± {np.std([50, 60, 61]):.1f}" in md
+    assert res["table1"]["ad-e2e-jepa-rollout"]["epdms"] == [70.0, 0.0, 1]
+    assert "| + rollout (`python train.py --rollout`: + 500 rollout steps) | 1 | 70.0 |" in md
+    assert list(res["sweep"]) == [256, 1024, 2048]
+    # runs that reproduce.sh makes but this folder lacks are listed, not skipped silently
+    assert any(p.endswith("bench.json") for p in res["missing"]) and "## Missing" in md
+
+
+def test_cli_refuses_a_folder_that_does_not_exist(tmp_path):
+    r = subprocess.run([sys.executable, "report.py", str(tmp_path / "nope")], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode != 0 and "run `bash reproduce.sh` first" in r.stderr
