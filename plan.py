@@ -142,11 +142,10 @@ def table(rows, title):
         tm = f"{r['time_s']:.3f}" if r.get("time_s") is not None else "-"
         print(f"{name:28s} {r['epdms']:6.1f} {r['epdms_dagger']:6.1f} {tm:>7s} {r['fde']:5.2f} {r['dx']:5.2f} "
               f"{r['dy']:5.2f} {r['dtheta_deg']:5.1f} {hit:>11s}")
-    print(f"\n{'method (Table 4 layout)':28s} " + " ".join(f"{k.upper():>5s}" for k in
-                                                           ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec")) + "  EPDMS")
+    print(f"\n{'method (Table 4 layout)':28s} " + " ".join(f"{k.upper():>5s}" for k in M.KEYS) + "  EPDMS")
     for name, r in rows:
-        print(f"{name:28s} " + " ".join(f"{r[k]:5.1f}" if r.get(k) is not None else "    -" for k in
-                                        ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec")) + f" {r['epdms']:6.1f}")
+        print(f"{name:28s} " + " ".join(f"{r[k]:5.1f}" if r.get(k) is not None else "    -" for k in M.KEYS)
+              + f" {r['epdms']:6.1f}")
 
 
 def summarize(ds, scenes, picks, gt_rank=None, times=None):

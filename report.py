@@ -30,12 +30,12 @@ import sys
 
 import numpy as np
 
+from metrics import KEYS as SUB      # the EPDMS sub-metrics in Table 4's column order (numpy only)
+
 MAIN = (("ad-e2e-jepa", "AD-E2E-JEPA (`python train.py`: 4500 single-step steps)"),
         ("ad-e2e-jepa-rollout", "+ rollout (`python train.py --rollout`: + 500 rollout steps)"),
         ("ad-e2e-jepa-nosigreg", "without SIGReg (`--no-sigreg`, 500 steps)"))
 MATCHED = ("lewm", "dino-wm", "jepa-wm", "ad-e2e-jepa")
-SUB = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec")      # Table 4's column order
-REFERENCE = ("pose oracle", "constant velocity", "random candidate")
 
 
 def load(path, missing):

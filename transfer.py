@@ -48,12 +48,13 @@ import torch.nn as nn
 import torch.nn.functional as F_
 
 import data as D
+import metrics as M
 import plan as P
 import train as T_
 from model import VARIANT_TABLE, VARIANTS, WorldModel
 
 K, F = D.K, D.F
-TABLE_KEYS = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec")   # Table 3's column order
+TABLE_KEYS = M.KEYS                    # the sub-metrics in Table 3's column order
 
 
 # -----------------------------------------------------------------------------------------

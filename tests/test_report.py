@@ -15,7 +15,7 @@ PLAN_KEYS = ("epdms", "epdms_dagger", "time_s", "fde", "dx", "dy", "dtheta_deg",
 def fake_plan(value, vocab=256, scenes=660):
     """A plan JSON in plan.py's layout whose every metric equals value."""
     row = {k: float(value) for k in PLAN_KEYS}
-    base = {name: dict(row, hit1=None, hit5=None, time_s=None) for name in R.REFERENCE}
+    base = {name: dict(row, hit1=None, hit5=None, time_s=None) for name in ("pose oracle", "constant velocity", "random candidate")}
     base["pose oracle"]["fde"] = value / 10
     return dict(row, cost_rank_corr=0.5, scenes=scenes, goal_dist=24.0, vocab=vocab, baselines=base)
 
