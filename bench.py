@@ -3,6 +3,7 @@ bench.py -- how fast do we plan and train, and how close is that to the machine'
 
   python bench.py                       # CPU: planning 256..8192 candidates, training step
   python bench.py --dense-max 512       # largest vocabulary to time for the dense jepa-wm
+  python bench.py --compile --profile   # + a compiled planner row and the eager op profile
 
 Prints a table and writes bench.json. All figures come from this one run (the machine is
 shared and noisy: compare ratios measured together, not numbers from different runs).
@@ -12,10 +13,13 @@ shared and noisy: compare ratios measured together, not numbers from different r
     predictor width; the speedup at equal N is the paper's headline (~100x on an A100).
   * achieved FLOP/s of the rollout (analytic predictor FLOPs / time) and of a training step.
   * peak memory (max RSS on CPU, max allocated on CUDA).
+  * --compile: the same planner with a torch.compile'd predictor (plan.py --compile), same run;
+    --profile: the eager rollout's self time per aten op (where the time goes).
 Timings do not depend on the weights, so untrained models are used.
 """
 import argparse
 import json
+import os
 import resource
 import time
 
@@ -49,6 +53,10 @@ def main():
     ap.add_argument("--dense-max", type=int, default=256, help="largest N timed for jepa-wm (it is slow)")
     ap.add_argument("--reps", type=int, default=3, help="timed repetitions (1 above 1024 candidates)")
     ap.add_argument("--dtype", default="bf16", choices=("bf16", "fp32"), help="planning precision, as plan.py")
+    ap.add_argument("--compile", action="store_true",
+                    help="also time ad-e2e-jepa with a torch.compile'd predictor (plan.py --compile), same run")
+    ap.add_argument("--profile", action="store_true",
+                    help="also print where an eager rollout's time goes (torch.profiler, ad-e2e-jepa, N = 256)")
     ap.add_argument("--json", default="bench.json")
     args = ap.parse_args()
     dev = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
@@ -70,6 +78,14 @@ def main():
     frames = rng.integers(0, 255, size=(D.K + 2, 64, 128, 3), dtype=np.uint8)
     a_hist = rng.normal(size=(D.K, 3)) * [2.0, 0.1, 0.05]
     plan_rows = []
+    autocast_dev = "cuda" if dev.startswith("cuda") else "cpu"
+
+    def planner(m, cand):
+        """One scene's planning with model m over candidates cand, as plan.py runs it."""
+        def run():
+            with torch.autocast(autocast_dev, dtype=torch.bfloat16, enabled=args.dtype == "bf16"):
+                P.plan_costs(m, frames, a_hist, cand, batch=256)
+        return run
     peak_plan = res["matmul_gflops_bfloat16"] if args.dtype == "bf16" else peak
     for variant in ("ad-e2e-jepa", "jepa-wm"):
         m = WorldModel(ModelConfig(variant=variant)).to(dev).eval()
@@ -77,19 +93,55 @@ def main():
             if variant == "jepa-wm" and n > args.dense_max:
                 continue
             cand = np.cumsum(rng.normal(size=(n, D.F, 3)) * [2.0, 0.2, 0.05], axis=1)
-            def run():
-                with torch.autocast("cuda" if dev.startswith("cuda") else "cpu", dtype=torch.bfloat16,
-                                    enabled=args.dtype == "bf16"):
-                    P.plan_costs(m, frames, a_hist, cand, batch=256)
+            run = planner(m, cand)
             t = timeit(run, reps=args.reps if n <= 1024 else 1, warmup=1 if n <= 2048 else 0, sync=sync)
             flops = m.predictor_flops(batch=n, T=D.K + 1) * D.F
             plan_rows.append(dict(model=variant, vocab=n, time_s=t, rollout_gflops=flops / t / 1e9,
                                   mfu=flops / t / 1e9 / peak_plan))
             print(f"  plan {variant:12s} N={n:5d}: {t:8.3f} s/scene  {flops / t / 1e9:7.1f} GFLOP/s "
                   f"({100 * flops / t / 1e9 / peak_plan:4.1f} % of {args.dtype} matmul)")
+    # --- where the eager rollout's time goes: self time per aten op, the top ones --------------
+    if args.profile:
+        from torch.profiler import ProfilerActivity, profile
+        m = WorldModel(ModelConfig()).to(dev).eval()
+        cand = np.cumsum(rng.normal(size=(256, D.F, 3)) * [2.0, 0.2, 0.05], axis=1)
+        run = planner(m, cand)
+        run()                                                                 # warm-up
+        acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if dev.startswith("cuda") else [])
+        with profile(activities=acts) as prof:
+            for _ in range(3):
+                run()
+            sync()
+        ops = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+        total = sum(e.self_cpu_time_total for e in ops)
+        res["profile_self_cpu_share"] = {e.key: e.self_cpu_time_total / total for e in ops[:10]}
+        print("  eager rollout, share of self CPU time: " +
+              ", ".join(f"{k} {100 * v:.1f} %" for k, v in res["profile_self_cpu_share"].items()))
+
+    # --- the same planner with a compiled predictor (plan.py --compile) ------------------------
+    # As plan.py --compile does it: the first call compiles for its batch shape (chunks of 256).
+    if args.compile:
+        m = WorldModel(ModelConfig()).to(dev).eval()
+        m.predictor = torch.compile(m.predictor)
+        for n in [int(v) for v in args.vocab.split(",")]:
+            cand = np.cumsum(rng.normal(size=(n, D.F, 3)) * [2.0, 0.2, 0.05], axis=1)
+            run = planner(m, cand)
+            if "compile_s" not in res:
+                t0 = time.perf_counter(); run(); sync()
+                res["compile_s"] = time.perf_counter() - t0   # the one-off compile (+ one scene)
+                print(f"  compile of the predictor (first scene included): {res['compile_s']:.1f} s")
+            t = timeit(run, reps=args.reps if n <= 1024 else 1, warmup=1 if n <= 2048 else 0, sync=sync)
+            flops = m.predictor_flops(batch=n, T=D.K + 1) * D.F
+            plan_rows.append(dict(model="ad-e2e-jepa (compiled)", vocab=n, time_s=t,
+                                  rollout_gflops=flops / t / 1e9, mfu=flops / t / 1e9 / peak_plan))
+            print(f"  plan {'compiled':12s} N={n:5d}: {t:8.3f} s/scene  {flops / t / 1e9:7.1f} GFLOP/s "
+                  f"({100 * flops / t / 1e9 / peak_plan:4.1f} % of {args.dtype} matmul)")
     res["plan"] = plan_rows
     t_ad = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "ad-e2e-jepa"}
     t_dense = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "jepa-wm"}
+    t_comp = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "ad-e2e-jepa (compiled)"}
+    if t_comp:
+        res["compile_speedup"] = {n: t_ad[n] / t_comp[n] for n in t_comp if n in t_ad}
     res["speedup_vs_jepa_wm"] = {n: t_dense[n] / t_ad[n] for n in t_dense if n in t_ad}
     ns = sorted(t_ad)
     res["time_growth_per_doubling"] = [t_ad[b] / t_ad[a] for a, b in zip(ns, ns[1:])]
@@ -117,11 +169,12 @@ def main():
     res["peak_memory_mb"] = (torch.cuda.max_memory_allocated() / 2 ** 20 if dev.startswith("cuda")
                              else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
     print(f"speedup over jepa-wm: " + ", ".join(f"N={n}: {s:.0f}x" for n, s in res["speedup_vs_jepa_wm"].items()))
+    if t_comp:
+        print(f"compiled vs eager: " + ", ".join(f"N={n}: {s:.2f}x" for n, s in res["compile_speedup"].items()))
     print(f"time growth per doubling of N: " + ", ".join(f"{g:.2f}" for g in res["time_growth_per_doubling"]))
     print(f"peak memory {res['peak_memory_mb']:.0f} MB")
     with open(args.json + ".tmp", "w") as fh:
         json.dump(res, fh, indent=1)
-    import os
     os.replace(args.json + ".tmp", args.json)
     print(f"wrote {args.json}")
 

@@ -1315,6 +1315,9 @@ def main(argv=None):
     ap.add_argument("--bench", action="store_true", help="print simulation and rendering throughput, build nothing")
     ap.add_argument("--train-maps", type=int, default=None,
                     help="training maps (default 24); val and test keep their maps, so runs compare")
+    ap.add_argument("--train-logs-per-map", type=int, default=None,
+                    help="logs driven on each training map (default 6); with --train-maps, trades "
+                         "map variety against logs at a fixed dataset size (72 x 2 = 24 x 6 logs)")
     ap.add_argument("--counterfactual", type=float, default=None,
                     help="fraction of training windows that also get a counterfactual future (default 0)")
     args = ap.parse_args(argv)
@@ -1330,6 +1333,10 @@ def main(argv=None):
         if args.train_maps < 1:
             sys.exit(f"error: --train-maps {args.train_maps} must be a positive number of maps")
         cfg.train_maps = args.train_maps
+    if args.train_logs_per_map is not None:
+        if args.train_logs_per_map < 1:
+            sys.exit(f"error: --train-logs-per-map {args.train_logs_per_map} must be a positive number of logs")
+        cfg.train_logs_per_map = args.train_logs_per_map
     if args.counterfactual is not None:
         if not 0.0 <= args.counterfactual <= 1.0:
             sys.exit(f"error: --counterfactual {args.counterfactual} must be a fraction in [0, 1]")

@@ -210,6 +210,9 @@ def parse_args(argv=None):
                     help="diagnostic only: on N scenes (of those with goals > 10 m), learned vs perfect cost of the "
                          "ground-truth path scaled by 0.5..1.5 (does the model know how far a candidate goes?)")
     ap.add_argument("--dtype", default="bf16", choices=("bf16", "fp32"), help="rollout precision (autocast)")
+    ap.add_argument("--compile", action="store_true",
+                    help="torch.compile the predictor (fuses its elementwise work; on 2 CPU cores ~2x faster "
+                         "planning after a one-off compile of ~30-60 s; needs a C++ compiler on CPU)")
     return ap.parse_args(argv)
 
 
@@ -233,6 +236,13 @@ if __name__ == "__main__":
               f"{ckpt['data']} ({ckpt['data_hash']})")
     scenes = evenly_spaced(np.arange(len(ds)), args.scenes)
     variant = model.cfg.variant
+    if args.compile:
+        # The predictor is called 8 times per scene on (N+1, K+1, h, w, d) windows: one shape, so
+        # one compile. At the toy's width (128) its matmuls are small and the elementwise work
+        # between them (LayerNorm, AdaLN modulation, RoPE, GELU, residual gates) dominates the
+        # time; the compiler fuses it. The first scene pays the compile (excluded from the median
+        # time: the first two scenes are warm-up).
+        model.predictor = torch.compile(model.predictor)
     # bf16 matmuls: 2.5x faster planning on this CPU (AMX) and on GPUs; --dtype fp32 to compare.
     autocast = torch.autocast("cuda" if device.startswith("cuda") else "cpu", dtype=torch.bfloat16,
                               enabled=args.dtype == "bf16")

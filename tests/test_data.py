@@ -208,3 +208,13 @@ def test_tiny_cli_builds_and_loads(tmp_path):
     r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "--tiny", "--out", more, "--train-maps", "0"],
                        capture_output=True, text=True, cwd=ROOT)
     assert r.returncode != 0 and "--train-maps 0" in r.stderr
+    # --train-logs-per-map trades logs for maps at a fixed size; its bad value is named.
+    fewer = str(tmp_path / "cli4")
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "--tiny", "--out", fewer, "--train-maps", "4",
+                        "--train-logs-per-map", "1"], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    c = D.Dataset(fewer, "train", load_frames=False)
+    assert len(c.logs) == len(a.logs) and len({name.rsplit("_", 1)[0] for name in c.meta["logs"]["train"]}) == 4
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "--tiny", "--out", fewer,
+                        "--train-logs-per-map", "0"], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode != 0 and "--train-logs-per-map 0" in r.stderr
