@@ -79,6 +79,7 @@ def main():
     a_hist = rng.normal(size=(D.K, 3)) * [2.0, 0.1, 0.05]
     plan_rows = []
     autocast_dev = "cuda" if dev.startswith("cuda") else "cpu"
+    peak_plan = res["matmul_gflops_bfloat16"] if args.dtype == "bf16" else peak
 
     def planner(m, cand):
         """One scene's planning with model m over candidates cand, as plan.py runs it."""
@@ -86,20 +87,24 @@ def main():
             with torch.autocast(autocast_dev, dtype=torch.bfloat16, enabled=args.dtype == "bf16"):
                 P.plan_costs(m, frames, a_hist, cand, batch=256)
         return run
-    peak_plan = res["matmul_gflops_bfloat16"] if args.dtype == "bf16" else peak
+
+    def time_plan(label, m, n):
+        """Median s/scene of planning n random candidates with m; appends a row and prints it."""
+        cand = np.cumsum(rng.normal(size=(n, D.F, 3)) * [2.0, 0.2, 0.05], axis=1)
+        t = timeit(planner(m, cand), reps=args.reps if n <= 1024 else 1, warmup=1 if n <= 2048 else 0, sync=sync)
+        flops = m.predictor_flops(batch=n, T=D.K + 1) * D.F
+        plan_rows.append(dict(model=label, vocab=n, time_s=t, rollout_gflops=flops / t / 1e9,
+                              mfu=flops / t / 1e9 / peak_plan))
+        print(f"  plan {label:22s} N={n:5d}: {t:8.3f} s/scene  {flops / t / 1e9:7.1f} GFLOP/s "
+              f"({100 * flops / t / 1e9 / peak_plan:4.1f} % of {args.dtype} matmul)")
+
+    vocab = [int(v) for v in args.vocab.split(",")]
     for variant in ("ad-e2e-jepa", "jepa-wm"):
         m = WorldModel(ModelConfig(variant=variant)).to(dev).eval()
-        for n in [int(v) for v in args.vocab.split(",")]:
+        for n in vocab:
             if variant == "jepa-wm" and n > args.dense_max:
                 continue
-            cand = np.cumsum(rng.normal(size=(n, D.F, 3)) * [2.0, 0.2, 0.05], axis=1)
-            run = planner(m, cand)
-            t = timeit(run, reps=args.reps if n <= 1024 else 1, warmup=1 if n <= 2048 else 0, sync=sync)
-            flops = m.predictor_flops(batch=n, T=D.K + 1) * D.F
-            plan_rows.append(dict(model=variant, vocab=n, time_s=t, rollout_gflops=flops / t / 1e9,
-                                  mfu=flops / t / 1e9 / peak_plan))
-            print(f"  plan {variant:12s} N={n:5d}: {t:8.3f} s/scene  {flops / t / 1e9:7.1f} GFLOP/s "
-                  f"({100 * flops / t / 1e9 / peak_plan:4.1f} % of {args.dtype} matmul)")
+            time_plan(variant, m, n)
     # --- where the eager rollout's time goes: self time per aten op, the top ones --------------
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
@@ -123,19 +128,12 @@ def main():
     if args.compile:
         m = WorldModel(ModelConfig()).to(dev).eval()
         m.predictor = torch.compile(m.predictor)
-        for n in [int(v) for v in args.vocab.split(",")]:
-            cand = np.cumsum(rng.normal(size=(n, D.F, 3)) * [2.0, 0.2, 0.05], axis=1)
-            run = planner(m, cand)
-            if "compile_s" not in res:
-                t0 = time.perf_counter(); run(); sync()
-                res["compile_s"] = time.perf_counter() - t0   # the one-off compile (+ one scene)
-                print(f"  compile of the predictor (first scene included): {res['compile_s']:.1f} s")
-            t = timeit(run, reps=args.reps if n <= 1024 else 1, warmup=1 if n <= 2048 else 0, sync=sync)
-            flops = m.predictor_flops(batch=n, T=D.K + 1) * D.F
-            plan_rows.append(dict(model="ad-e2e-jepa (compiled)", vocab=n, time_s=t,
-                                  rollout_gflops=flops / t / 1e9, mfu=flops / t / 1e9 / peak_plan))
-            print(f"  plan {'compiled':12s} N={n:5d}: {t:8.3f} s/scene  {flops / t / 1e9:7.1f} GFLOP/s "
-                  f"({100 * flops / t / 1e9 / peak_plan:4.1f} % of {args.dtype} matmul)")
+        t0 = time.perf_counter()
+        planner(m, np.zeros((vocab[0], D.F, 3)))(); sync()
+        res["compile_s"] = time.perf_counter() - t0   # the one-off compile (+ one scene)
+        print(f"  compile of the predictor (first scene included): {res['compile_s']:.1f} s")
+        for n in vocab:
+            time_plan("ad-e2e-jepa (compiled)", m, n)
     res["plan"] = plan_rows
     t_ad = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "ad-e2e-jepa"}
     t_dense = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "jepa-wm"}

@@ -211,8 +211,9 @@ def parse_args(argv=None):
                          "ground-truth path scaled by 0.5..1.5 (does the model know how far a candidate goes?)")
     ap.add_argument("--dtype", default="bf16", choices=("bf16", "fp32"), help="rollout precision (autocast)")
     ap.add_argument("--compile", action="store_true",
-                    help="torch.compile the predictor (fuses its elementwise work; on 2 CPU cores ~2x faster "
-                         "planning after a one-off compile of ~30-60 s; needs a C++ compiler on CPU)")
+                    help="torch.compile the predictor (fuses its elementwise work; on 2 CPU cores ~1.5x faster "
+                         "planning after a one-off compile of ~35-45 s, ~5 s with a warm cache; needs a C++ "
+                         "compiler on CPU; not bit-identical to eager)")
     return ap.parse_args(argv)
 
 
@@ -237,8 +238,9 @@ if __name__ == "__main__":
     scenes = evenly_spaced(np.arange(len(ds)), args.scenes)
     variant = model.cfg.variant
     if args.compile:
-        # The predictor is called 8 times per scene on (N+1, K+1, h, w, d) windows: one shape, so
-        # one compile. At the toy's width (128) its matmuls are small and the elementwise work
+        # The predictor is called 8 times per scene on (B, K+1, h, w, d) windows, B = --batch and
+        # the remainder of the N+1 candidates (256 and 1 at N = 256): two shapes, compiled once
+        # each on the first scene, then reused. At the toy's width (128) its matmuls are small and the elementwise work
         # between them (LayerNorm, AdaLN modulation, RoPE, GELU, residual gates) dominates the
         # time; the compiler fuses it. The first scene pays the compile (excluded from the median
         # time: the first two scenes are warm-up).
