@@ -19,6 +19,14 @@
 # each); the default on the matched scenes 0.5 min; candidate sweep 14.8 min; transfer 6 min;
 # bench 3.3 min; total 129 min + 0.5. SEEDS=3 adds two more seeds of the main rows and of the
 # transfer arms: ~4.1 h in all.
+#
+# Resumable: the ~4 h of SEEDS=3 rarely fit one sitting, so rerunning the script after an
+# interruption (Ctrl-C, a crash, a closed laptop) picks up where it stopped. A step whose output
+# exists is skipped (a training run's train.json, a plan's or transfer's JSON, all written
+# atomically and last, so their presence means the step finished); a training run that has a
+# checkpoint but no train.json continues from it with `train.py --resume` (bit-exact on CPU, so
+# the numbers are those of an uninterrupted run). The data folder rebuilds itself if stale;
+# to start over, delete $OUT. Raising SEEDS later reuses the seeds already run.
 set -euo pipefail
 cd "$(dirname "$0")"
 SEEDS=${SEEDS:-3}
@@ -27,38 +35,67 @@ PLAN_DENSE=${PLAN_DENSE:-20}
 SWEEP_SCENES=${SWEEP_SCENES:-25}
 OUT=${OUT:-out/repro}
 mkdir -p "$OUT" results
+# The knobs are part of what $OUT holds: reusing it with other values would mix two experiments.
+knobs="BASE_STEPS=$BASE_STEPS PLAN_DENSE=$PLAN_DENSE SWEEP_SCENES=$SWEEP_SCENES"
+if [[ -f "$OUT/knobs" && "$(cat "$OUT/knobs")" != "$knobs" ]]; then
+  echo "error: $OUT was made with $(cat "$OUT/knobs"), this run has $knobs: pass another OUT=... or delete $OUT" >&2
+  exit 1
+fi
+echo "$knobs" > "$OUT/knobs"
+
+# train NAME FLAGS...: train OUT/NAME unless it finished; resume it if it was interrupted.
+train() {
+  local name=$1; shift
+  if [[ -f "$OUT/$name/train.json" ]]; then echo "reproduce: $OUT/$name finished, skipped"; return; fi
+  local resume=()
+  if [[ -f "$OUT/$name/ckpt.pt" ]]; then resume=(--resume); echo "reproduce: resuming $OUT/$name"; fi
+  python train.py "$@" --out "$OUT" --name "$name" "${resume[@]}"
+}
+# once JSON COMMAND...: run COMMAND unless its output JSON exists (plan.py, transfer.py, bench.py).
+once() {
+  local json=$1; shift
+  if [[ -f "$json" ]]; then echo "reproduce: $json exists, skipped"; return; fi
+  "$@" --json "$json"
+}
 
 python data.py                                              # builds data/toy if missing or stale
 # Table 1, matched budget: every variant sees BASE_STEPS x 64 samples of the same data.
 for m in lewm dino-wm jepa-wm ad-e2e-jepa; do
-  python train.py --model "$m" --max-steps "$BASE_STEPS" --eval-interval "$BASE_STEPS" --out "$OUT" --name "$m-$BASE_STEPS-s0"
-  python plan.py --ckpt "$OUT/$m-$BASE_STEPS-s0/ckpt.pt" --vocab 256 --scenes "$PLAN_DENSE" --perfect-scenes 5
+  train "$m-$BASE_STEPS-s0" --model "$m" --max-steps "$BASE_STEPS" --eval-interval "$BASE_STEPS"
+  once "$OUT/$m-$BASE_STEPS-s0/plan_vocab256_test.json" \
+    python plan.py --ckpt "$OUT/$m-$BASE_STEPS-s0/ckpt.pt" --vocab 256 --scenes "$PLAN_DENSE" --perfect-scenes 5
 done
 # Table 1 main rows and the SIGReg ablation, SEEDS seeds each, the whole test split.
 for seed in $(seq 0 $((SEEDS - 1))); do
-  python train.py                     --seed "$seed" --out "$OUT" --name "ad-e2e-jepa-s$seed"
+  train "ad-e2e-jepa-s$seed" --seed "$seed"
   # `train.py --rollout` = the single-step run above + 500 rollout steps; --init reuses that run
   # instead of training its 4500 warm-start steps again (bit-identical, tested).
-  python train.py --rollout --init "$OUT/ad-e2e-jepa-s$seed/ckpt.pt" --max-steps 500 --lr 3e-4 \
-                                      --seed "$seed" --out "$OUT" --name "ad-e2e-jepa-rollout-s$seed"
-  python train.py --no-sigreg --max-steps 500 --eval-interval 250 --seed "$seed" --out "$OUT" --name "ad-e2e-jepa-nosigreg-s$seed"
+  train "ad-e2e-jepa-rollout-s$seed" --rollout --init "$OUT/ad-e2e-jepa-s$seed/ckpt.pt" --max-steps 500 --lr 3e-4 \
+    --seed "$seed"
+  train "ad-e2e-jepa-nosigreg-s$seed" --no-sigreg --max-steps 500 --eval-interval 250 --seed "$seed"
   for run in ad-e2e-jepa ad-e2e-jepa-rollout ad-e2e-jepa-nosigreg; do
-    python plan.py --ckpt "$OUT/$run-s$seed/ckpt.pt" --vocab 256
+    once "$OUT/$run-s$seed/plan_vocab256_test.json" python plan.py --ckpt "$OUT/$run-s$seed/ckpt.pt" --vocab 256
   done
 done
 # Table 1 at a matched budget, last row: the default on the matched rows' scenes (the same
 # training wall time as one 300-step dense run).
-python plan.py --ckpt "$OUT/ad-e2e-jepa-s0/ckpt.pt" --vocab 256 --scenes "$PLAN_DENSE" --perfect-scenes 5 \
-  --json "$OUT/ad-e2e-jepa-s0/plan_vocab256_test$PLAN_DENSE.json"
+once "$OUT/ad-e2e-jepa-s0/plan_vocab256_test$PLAN_DENSE.json" \
+  python plan.py --ckpt "$OUT/ad-e2e-jepa-s0/ckpt.pt" --vocab 256 --scenes "$PLAN_DENSE" --perfect-scenes 5
 # Table 1, lower part: more candidates for the default model (seed 0), on SWEEP_SCENES scenes.
 for n in 256 512 1024 2048 4096 8192; do
-  python plan.py --ckpt "$OUT/ad-e2e-jepa-s0/ckpt.pt" --vocab "$n" --scenes "$SWEEP_SCENES" --perfect-scenes 0 \
-    --json "$OUT/ad-e2e-jepa-sweep-s0/plan_vocab${n}_test.json"
+  once "$OUT/ad-e2e-jepa-sweep-s0/plan_vocab${n}_test.json" \
+    python plan.py --ckpt "$OUT/ad-e2e-jepa-s0/ckpt.pt" --vocab "$n" --scenes "$SWEEP_SCENES" --perfect-scenes 0
 done
-# Table 3: transfer, both arms, SEEDS seeds each.
-python transfer.py --projector pretrained --ckpt "$OUT/ad-e2e-jepa-rollout-s0/ckpt.pt" --seeds "$SEEDS" --out "$OUT/transfer_pretrained"
-python transfer.py --projector random     --ckpt "$OUT/ad-e2e-jepa-rollout-s0/ckpt.pt" --seeds "$SEEDS" --out "$OUT/transfer_random"
-python bench.py --json "$OUT/bench.json"
+# Table 3: transfer, both arms, SEEDS seeds each (rerun if an earlier pass used another SEEDS).
+for arm in pretrained random; do
+  j="$OUT/transfer_$arm/transfer.json"
+  if [[ -f "$j" ]] && ! python -c "import json, sys; sys.exit(len(json.load(open(sys.argv[1]))['seeds']) != $SEEDS)" "$j"; then
+    rm "$j"
+  fi
+  once "$OUT/transfer_$arm/transfer.json" \
+    python transfer.py --projector "$arm" --ckpt "$OUT/ad-e2e-jepa-rollout-s0/ckpt.pt" --seeds "$SEEDS" --out "$OUT/transfer_$arm"
+done
+once "$OUT/bench.json" python bench.py
 
 # One results file (results/results.md + results/results.json), every number read from the runs'
 # JSON outputs: mean +- std over seeds per row. report.py can rebuild it at any time.

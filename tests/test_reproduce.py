@@ -1,0 +1,101 @@
+"""reproduce.sh's bookkeeping, with `python` replaced by a recorder (no training, ~1 s).
+
+What is checked is the script's own logic, which a 2-4 h run would otherwise be the first to
+exercise: every checkpoint a command reads is trained earlier in the script; a rerun skips what
+finished and resumes what was interrupted; changed knobs are refused; and the transfer arms rerun
+when SEEDS changes.
+"""
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def run_script(tmp_path, out, seeds=1, **env_extra):
+    """Run reproduce.sh from a copy of the repo root whose `python` logs its argv and exits 0."""
+    log = tmp_path / "calls.log"
+    bindir = tmp_path / "bin"
+    bindir.mkdir(exist_ok=True)
+    fake = bindir / "python"
+    # `python -c` (the script's JSON check) goes to the real interpreter; everything else is logged.
+    fake.write_text(f'#!/bin/sh\nif [ "$1" = "-c" ]; then exec {sys.executable} "$@"; fi\n'
+                    f'echo "$@" >> {log}\n')
+    fake.chmod(0o755)
+    env = dict(os.environ, PATH=f"{bindir}:{os.environ['PATH']}", SEEDS=str(seeds), OUT=str(out), **env_extra)
+    if log.exists():
+        log.unlink()
+    r = subprocess.run(["bash", os.path.join(ROOT, "reproduce.sh")], env=env, capture_output=True, text=True,
+                       cwd=tmp_path)
+    calls = log.read_text().splitlines() if log.exists() else []
+    return r, [c.split() for c in calls]
+
+
+def flag(call, name):
+    return call[call.index(name) + 1] if name in call else None
+
+
+def test_fresh_run_order_and_dependencies(tmp_path):
+    out = tmp_path / "repro"
+    r, calls = run_script(tmp_path, out, seeds=2)
+    assert r.returncode == 0, r.stderr
+    scripts = [c[0] for c in calls]
+    # 4 matched rows + 3 main rows x 2 seeds; 4 + 3 x 2 + 1 + 6 plans; 2 transfer arms; bench; report
+    assert scripts.count("train.py") == 4 + 3 * 2
+    assert scripts.count("plan.py") == 4 + 3 * 2 + 1 + 6
+    assert scripts.count("transfer.py") == 2 and scripts.count("bench.py") == 1
+    assert scripts[0] == "data.py" and scripts[-1] == "report.py"
+    trained = set()
+    for c in calls:
+        assert "--resume" not in c                       # nothing to resume in a fresh folder
+        for f in ("--ckpt", "--init"):                   # what a command reads was trained before it
+            if flag(c, f):
+                assert os.path.dirname(flag(c, f)) in trained, (c, trained)
+        if c[0] == "train.py":
+            trained.add(os.path.join(flag(c, "--out"), flag(c, "--name")))
+    # every seed's main rows exist, with that seed
+    for s in range(2):
+        names = {flag(c, "--name"): flag(c, "--seed") for c in calls if c[0] == "train.py"}
+        for run in ("ad-e2e-jepa", "ad-e2e-jepa-rollout", "ad-e2e-jepa-nosigreg"):
+            assert names[f"{run}-s{s}"] == str(s)
+    assert all(flag(c, "--seeds") == "2" for c in calls if c[0] == "transfer.py")
+
+
+def test_rerun_skips_finished_and_resumes_interrupted(tmp_path):
+    out = tmp_path / "repro"
+    run_script(tmp_path, out)
+    # lewm finished (train.json + its plan); ad-e2e-jepa-s0 was interrupted (checkpoint, no train.json);
+    # the pretrained transfer arm finished with 1 seed.
+    (out / "lewm-300-s0").mkdir(parents=True)
+    (out / "lewm-300-s0" / "train.json").write_text("{}")
+    (out / "lewm-300-s0" / "plan_vocab256_test.json").write_text("{}")
+    (out / "ad-e2e-jepa-s0").mkdir()
+    (out / "ad-e2e-jepa-s0" / "ckpt.pt").write_bytes(b"")
+    (out / "transfer_pretrained").mkdir()
+    (out / "transfer_pretrained" / "transfer.json").write_text(json.dumps({"seeds": [0]}))
+    r, calls = run_script(tmp_path, out)
+    assert r.returncode == 0, r.stderr
+    names = [flag(c, "--name") for c in calls if c[0] == "train.py"]
+    assert "lewm-300-s0" not in names and len(names) == 4 + 3 - 1
+    resumed = [flag(c, "--name") for c in calls if "--resume" in c]
+    assert resumed == ["ad-e2e-jepa-s0"]
+    plans = [flag(c, "--ckpt") for c in calls if c[0] == "plan.py"]
+    assert str(out / "lewm-300-s0" / "ckpt.pt") not in plans and len(plans) == 4 + 3 + 1 + 6 - 1
+    arms = [flag(c, "--projector") for c in calls if c[0] == "transfer.py"]
+    assert arms == ["random"]
+    # SEEDS=2 later: the 1-seed transfer result is stale and reruns; the seed-0 runs stay skipped
+    r, calls = run_script(tmp_path, out, seeds=2)
+    assert r.returncode == 0, r.stderr
+    assert [flag(c, "--projector") for c in calls if c[0] == "transfer.py"] == ["pretrained", "random"]
+    assert "lewm-300-s0" not in [flag(c, "--name") for c in calls if c[0] == "train.py"]
+
+
+def test_changed_knobs_are_refused(tmp_path):
+    out = tmp_path / "repro"
+    assert run_script(tmp_path, out)[0].returncode == 0
+    r, calls = run_script(tmp_path, out, PLAN_DENSE="10")
+    assert r.returncode != 0 and "PLAN_DENSE=20" in r.stderr and "another OUT" in r.stderr
+    assert calls == []                                   # refused before running anything
