@@ -17,8 +17,9 @@
 # built; its build adds ~3 min): matched rows 52.5 min (the three dense-ish baselines' training
 # dominates); the main rows of one seed 53.6 min (training 26 min, three 660-scene plans ~9 min
 # each); the default on the matched scenes 0.5 min; candidate sweep 14.8 min; transfer 6 min;
-# bench 3.3 min; total 129 min + 0.5. SEEDS=3 adds two more seeds of the main rows and of the
-# transfer arms: ~4.1 h in all.
+# bench 3.3 min; total 129 min + 0.5. SEEDS=3 adds two more seeds of the main rows (measured:
+# 77 min for seeds 1-2 by rerunning this script with SEEDS=3 over the SEEDS=1 folder, on a
+# quieter host) and of the transfer arms (~13 min): ~3.7 h in all from scratch.
 #
 # Resumable: the ~4 h of SEEDS=3 rarely fit one sitting, so rerunning the script after an
 # interruption (Ctrl-C, a crash, a closed laptop) picks up where it stopped. A step whose output
