@@ -240,9 +240,9 @@ if __name__ == "__main__":
     if args.compile:
         # The predictor is called 8 times per scene on (B, K+1, h, w, d) windows, B = --batch and
         # the remainder of the N+1 candidates (256 and 1 at N = 256): two shapes, compiled once
-        # each on the first scene, then reused. At the toy's width (128) its matmuls are small and the elementwise work
-        # between them (LayerNorm, AdaLN modulation, RoPE, GELU, residual gates) dominates the
-        # time; the compiler fuses it. The first scene pays the compile (excluded from the median
+        # each on the first scene, then reused. At the toy's width (128) its matmuls are small
+        # and the elementwise work between them (LayerNorm, AdaLN modulation, RoPE, GELU,
+        # residual gates) dominates the time; the compiler fuses it. The first scene pays the compile (excluded from the median
         # time: the first two scenes are warm-up).
         model.predictor = torch.compile(model.predictor)
     # bf16 matmuls: 2.5x faster planning on this CPU (AMX) and on GPUs; --dtype fp32 to compare.

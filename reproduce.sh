@@ -21,7 +21,7 @@
 # 77 min for seeds 1-2 by rerunning this script with SEEDS=3 over the SEEDS=1 folder, on a
 # quieter host) and of the transfer arms (~13 min): ~3.7 h in all from scratch.
 #
-# Resumable: the ~4 h of SEEDS=3 rarely fit one sitting, so rerunning the script after an
+# Resumable: the ~3.7 h of SEEDS=3 rarely fit one sitting, so rerunning the script after an
 # interruption (Ctrl-C, a crash, a closed laptop) picks up where it stopped. A step whose output
 # exists is skipped (a training run's train.json, a plan's or transfer's JSON, all written
 # atomically and last, so their presence means the step finished); a training run that has a
@@ -93,7 +93,7 @@ for arm in pretrained random; do
   if [[ -f "$j" ]] && ! python -c "import json, sys; sys.exit(len(json.load(open(sys.argv[1]))['seeds']) != $SEEDS)" "$j"; then
     rm "$j"
   fi
-  once "$OUT/transfer_$arm/transfer.json" \
+  once "$j" \
     python transfer.py --projector "$arm" --ckpt "$OUT/ad-e2e-jepa-rollout-s0/ckpt.pt" --seeds "$SEEDS" --out "$OUT/transfer_$arm"
 done
 once "$OUT/bench.json" python bench.py

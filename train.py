@@ -583,8 +583,8 @@ if __name__ == "__main__":
         plot_curves(history, os.path.join(run_dir, "curves.png"))
         final = {k: v for k, v in history[-1].items()}
         final["wall_s"] = round(time.time() - t_start, 1)
-        # train.json is written last and atomically: its presence means the run finished (reproduce.sh
-        # skips a run that has one and --resume's one that has only a checkpoint).
+        # train.json is written last and atomically, so its presence means the run finished:
+        # reproduce.sh skips a run that has one and resumes a run that has only a checkpoint.
         tmp = os.path.join(run_dir, "train.json.tmp")
         with open(tmp, "w") as fh:
             json.dump({"final": final, "config": cfg, "model_config": asdict(mcfg)}, fh, indent=1)
