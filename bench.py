@@ -11,7 +11,10 @@ shared and noisy: compare ratios measured together, not numbers from different r
   * planning: median time per scene of plan.plan_costs (encode K+2 frames, roll out N
     candidates F steps, Eq. 13 cost) for ad-e2e-jepa and the dense jepa-wm at the same
     predictor width; the speedup at equal N is the paper's headline (~100x on an A100).
-  * achieved FLOP/s of the rollout (analytic predictor FLOPs / time) and of a training step.
+    Both with model.plan_rollout (plan.py's default) and, at the first N, model.rollout
+    (plan.py --plain-rollout): what the shared-frame cache and the last-frame-only block save.
+  * achieved FLOP/s of the rollout (analytic FLOPs of the rollout that ran / time) and of a
+    training step.
   * peak memory (max RSS on CPU, max allocated on CUDA).
   * --compile: the same planner with a torch.compile'd predictor (plan.py --compile), same run;
     --profile: the eager rollout's self time per aten op (where the time goes).
@@ -81,18 +84,22 @@ def main():
     autocast_dev = "cuda" if dev.startswith("cuda") else "cpu"
     peak_plan = res["matmul_gflops_bfloat16"] if args.dtype == "bf16" else peak
 
-    def planner(m, cand):
+    def planner(m, cand, plain=False):
         """One scene's planning with model m over candidates cand, as plan.py runs it."""
         def run():
             with torch.autocast(autocast_dev, dtype=torch.bfloat16, enabled=args.dtype == "bf16"):
-                P.plan_costs(m, frames, a_hist, cand, batch=256)
+                P.plan_costs(m, frames, a_hist, cand, batch=256, plain=plain)
         return run
 
-    def time_plan(label, m, n):
+    def time_plan(label, m, n, plain=False):
         """Median s/scene of planning n random candidates with m; appends a row and prints it."""
         cand = np.cumsum(rng.normal(size=(n, D.F, 3)) * [2.0, 0.2, 0.05], axis=1)
-        t = timeit(planner(m, cand), reps=args.reps if n <= 1024 else 1, warmup=1 if n <= 2048 else 0, sync=sync)
-        flops = m.predictor_flops(batch=n, T=D.K + 1) * D.F
+        t = timeit(planner(m, cand, plain), reps=args.reps if n <= 1024 else 1, warmup=1 if n <= 2048 else 0,
+                   sync=sync)
+        # the FLOPs of the rollout that ran (chunks of 256 candidates, as plan_costs splits them)
+        chunks = [min(256, n - i) for i in range(0, n, 256)]
+        flops = sum(m.predictor_flops(batch=b, T=D.K + 1) * D.F if plain else m.plan_rollout_flops(b, D.F)
+                    for b in chunks)
         plan_rows.append(dict(model=label, vocab=n, time_s=t, rollout_gflops=flops / t / 1e9,
                               mfu=flops / t / 1e9 / peak_plan))
         print(f"  plan {label:22s} N={n:5d}: {t:8.3f} s/scene  {flops / t / 1e9:7.1f} GFLOP/s "
@@ -105,6 +112,7 @@ def main():
             if variant == "jepa-wm" and n > args.dense_max:
                 continue
             time_plan(variant, m, n)
+        time_plan(f"{variant} (plain rollout)", m, vocab[0], plain=True)
     # --- where the eager rollout's time goes: self time per aten op, the top ones --------------
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
@@ -138,6 +146,10 @@ def main():
     t_ad = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "ad-e2e-jepa"}
     t_dense = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "jepa-wm"}
     t_comp = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "ad-e2e-jepa (compiled)"}
+    t_plain = {r["model"][:-len(" (plain rollout)")]: r["time_s"] for r in plan_rows if r["model"].endswith("(plain rollout)")}
+    res["plan_rollout_speedup"] = {v: t_plain[v] / next(r["time_s"] for r in plan_rows if r["model"] == v and
+                                                         r["vocab"] == vocab[0]) for v in t_plain}
+    res["speedup_vs_jepa_wm_plain"] = t_plain["jepa-wm"] / t_plain["ad-e2e-jepa"]
     if t_comp:
         res["compile_speedup"] = {n: t_ad[n] / t_comp[n] for n in t_comp if n in t_ad}
     res["speedup_vs_jepa_wm"] = {n: t_dense[n] / t_ad[n] for n in t_dense if n in t_ad}
@@ -166,7 +178,9 @@ def main():
           f"{flops / t / 1e9:.1f} GFLOP/s ({100 * flops / t / 1e9 / peak:.1f} % of fp32 matmul)")
     res["peak_memory_mb"] = (torch.cuda.max_memory_allocated() / 2 ** 20 if dev.startswith("cuda")
                              else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
-    print(f"speedup over jepa-wm: " + ", ".join(f"N={n}: {s:.0f}x" for n, s in res["speedup_vs_jepa_wm"].items()))
+    print(f"speedup over jepa-wm: " + ", ".join(f"N={n}: {s:.1f}x" for n, s in res["speedup_vs_jepa_wm"].items())
+          + f" (both with model.rollout: {res['speedup_vs_jepa_wm_plain']:.1f}x)")
+    print(f"plan_rollout vs rollout at N={vocab[0]}: " + ", ".join(f"{v} {s:.2f}x" for v, s in res["plan_rollout_speedup"].items()))
     if t_comp:
         print(f"compiled vs eager: " + ", ".join(f"N={n}: {s:.2f}x" for n, s in res["compile_speedup"].items()))
     print(f"time growth per doubling of N: " + ", ".join(f"{g:.2f}" for g in res["time_growth_per_doubling"]))

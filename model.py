@@ -8,8 +8,9 @@ predictor, in the four variants the paper compares (Table 1).
   lewm         ViT trained from scratch -> CLS -> MLP+BatchNorm projector       -> AdaLN-zero predictor, 1 token/frame
 
 Paper: paper/ad-e2e-jepa.tex, Section "Method" (Eqs. 3-10, numbered as LaTeX prints them) and the
-Appendix "Rollout Setting" (Eqs. 19-22, implemented by `WorldModel.rollout`). The losses
-(Eqs. 9-12) live in train.py and sigreg.py; planning (Eqs. 13-14) in plan.py.
+Appendix "Rollout Setting" (Eqs. 19-22, implemented by `WorldModel.rollout`, and for planning by
+`WorldModel.plan_rollout`: the same numbers with the work the frame-causal mask makes redundant left
+out). The losses (Eqs. 9-12) live in train.py and sigreg.py; planning (Eqs. 13-14) in plan.py.
 
 Shapes used throughout: B batch, T frames in the window (T <= cfg.frames = K+1), (Hp, Wp) the
 encoder's patch grid, (h, w) the latent grid the predictor sees, D enc_dim, d latent dim.
@@ -171,11 +172,23 @@ class Attention(nn.Module):
         self.qkv = nn.Linear(dim, 3 * dim)
         self.proj = nn.Linear(dim, dim)
 
-    def forward(self, x, mask=None, rope=None):
+    def forward(self, x, mask=None, rope=None, prefix=None, keep=None, n_q=None):
+        """x (B, L, D) -> (B, L, D). mask: rows for x's tokens, columns for every key (prefix + x).
+        The three optional arguments serve the planner (AdaLNPredictor.forward with n_shared/last_only):
+          prefix (k, v), each (1, heads, Lp, hd): keys and values of Lp EARLIER tokens that every row
+                 shares (a KV cache), put before x's own; keep: a list that receives x's (k, v);
+          n_q:   only x's last n_q tokens produce outputs (B, n_q, D); all of x still gives keys."""
         B, L, D = x.shape  # batch, tokens, width
         q, k, v = self.qkv(x).view(B, L, 3, self.heads, D // self.heads).permute(2, 0, 3, 1, 4)  # each (B, heads, L, hd)
         if rope is not None:
             q, k = rotate(q, *rope), rotate(k, *rope)  # rope = (C, S, perm) tables
+        if keep is not None:
+            keep.append((k, v))
+        if prefix is not None:
+            k = torch.cat([prefix[0].expand(B, -1, -1, -1), k], dim=2)  # (B, heads, Lp+L, hd)
+            v = torch.cat([prefix[1].expand(B, -1, -1, -1), v], dim=2)
+        if n_q is not None:
+            q, mask, L = q[:, :, L - n_q:], mask[L - n_q:], n_q  # (B, heads, n_q, hd): the last n_q queries
         x = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, heads, L, hd)
         return self.proj(x.transpose(1, 2).reshape(B, L, D))  # (B, L, D)
 
@@ -206,8 +219,12 @@ class ViTBlock(nn.Module):
         self.norm1, self.attn, self.ls1 = nn.LayerNorm(dim, eps=1e-6), Attention(dim, heads), LayerScale(dim)
         self.norm2, self.mlp, self.ls2 = nn.LayerNorm(dim, eps=1e-6), Mlp(dim, int(dim * mlp_ratio)), LayerScale(dim)
 
-    def forward(self, x, mask=None):
-        x = x + self.ls1(self.attn(self.norm1(x), mask))
+    def forward(self, x, mask=None, prefix=None, keep=None, n_q=None):
+        """prefix/keep/n_q: the planner's KV cache and last-tokens-only outputs (Attention.forward)."""
+        att = self.attn(self.norm1(x), mask, None, prefix, keep, n_q)  # (B, L or n_q, D)
+        if n_q is not None:
+            x = x[:, x.shape[1] - n_q:]
+        x = x + self.ls1(att)
         return x + self.ls2(self.mlp(self.norm2(x)))
 
 
@@ -253,8 +270,10 @@ class AdaLNBlock(nn.Module):
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
         self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 6 * dim))
 
-    def forward(self, x, c, mask, rope):
-        """x (B, T*n, P) tokens, frame-major; c (B, T, P) one action embedding per frame."""
+    def forward(self, x, c, mask, rope, prefix=None, keep=None, last_only=False):
+        """x (B, T*n, P) tokens, frame-major; c (B, T, P) one action embedding per frame.
+        prefix/keep: the KV cache of Attention.forward; last_only: return only the last frame's
+        n tokens (B, n, P) -- the planner's last block, whose other outputs nobody reads."""
         B, L, P = x.shape
         T = c.shape[1]
         n = L // T  # tokens per frame = h*w (NOT grid**2: the toy's grid is 2x4)
@@ -263,9 +282,33 @@ class AdaLNBlock(nn.Module):
         mod = self.adaLN_modulation(c)[:, :, None]  # (B, T, 1, 6P)
         shift_msa, scale_msa, gate_msa, shift_mlp, scale_mlp, gate_mlp = mod.chunk(6, dim=-1)  # each (B, T, 1, P)
         h = modulate(self.norm1(x).view(B, T, n, P), shift_msa, scale_msa).view(B, L, P)
-        x = x + (gate_msa * self.attn(h, mask, rope).view(B, T, n, P)).view(B, L, P)
+        att = self.attn(h, mask, rope, prefix, keep, n_q=n if last_only else None)  # (B, L or n, P)
+        if last_only:  # from here on only the last frame's tokens and modulation rows
+            x, T, L = x[:, L - n:], 1, n
+            gate_msa, shift_mlp, scale_mlp, gate_mlp = (m[:, -1:] for m in (gate_msa, shift_mlp, scale_mlp, gate_mlp))
+        x = x + (gate_msa * att.view(B, T, n, P)).view(B, L, P)
         h = modulate(self.norm2(x).view(B, T, n, P), shift_mlp, scale_mlp).view(B, L, P)
         return x + (gate_mlp * self.mlp(h).view(B, T, n, P)).view(B, L, P)
+
+
+def shared_prefix_cache(blocks, x, mask, rope=None, c=None):
+    """The planner's KV cache of the frames every candidate shares.
+
+    At rollout step j the window's first K+1-j frames are context frames under logged actions: the
+    same for all N candidates. Attention is frame-causal, so their states never depend on the later
+    (candidate-specific) frames: one batch-1 pass over them gives, at every block, the keys and values
+    that all N rows would have computed. The N rows then run only their own frames, attending to
+    [cached keys, own keys] (Attention's prefix). Exact up to float rounding; it only saves work.
+    x (1, Ls, P) the shared tokens, mask the window's (L, L) mask; c (1, n_shared, P) AdaLN's
+    conditioning (None: ViT blocks). Returns one (k, v) per block, each (1, heads, Ls, hd)."""
+    Ls = x.shape[1]
+    mask, kept = mask[:Ls, :Ls], []
+    for block in blocks:
+        if c is None:
+            x = block(x, mask, keep=kept)
+        else:
+            x = block(x, c, mask, (rope[0][:Ls], rope[1][:Ls], rope[2]), keep=kept)
+    return kept
 
 
 class AdaLNPredictor(nn.Module):
@@ -292,18 +335,26 @@ class AdaLNPredictor(nn.Module):
         self.register_buffer("rope_perm", perm, persistent=False)
         self.register_buffer("mask", frame_causal_mask(cfg.frames, h * w), persistent=False)
 
-    def forward(self, z, a):
+    def forward(self, z, a, n_shared=0, last_only=False):
+        """n_shared, last_only: the planner's exact savings (see shared_prefix_cache); the output then
+        covers frames n_shared.. only, or only the last frame: (B, T - n_shared or 1, h, w, d)."""
         B, T, h, w, d = z.shape  # batch, frames, latent grid, latent dim
-        L = T * h * w
-        x = self.in_proj(z.reshape(B, L, d))  # (B, L, P)
-        c = self.action_embed(a)  # (B, T, P): E_a(a_j), one conditioning vector per frame
+        s, L, Ls = n_shared, T * h * w, n_shared * h * w  # shared frames; tokens in the window, in them
         rope, mask = (self.rope_C[:L], self.rope_S[:L], self.rope_perm), self.mask[:L, :L]
-        for block in self.blocks:
-            x = block(x, c, mask, rope)
-        out = self.out_proj(self.norm(x)).view(B, T, h, w, d)  # (B, T, h, w, d)
+        prefix = [None] * len(self.blocks)
+        if s:  # the shared frames once, from row 0: (1, Ls, P) tokens, (1, s, P) conditioning
+            prefix = shared_prefix_cache(self.blocks, self.in_proj(z[:1, :s].reshape(1, Ls, d)), mask, rope,
+                                         self.action_embed(a[:1, :s]))
+            rope, mask = (rope[0][Ls:], rope[1][Ls:], rope[2]), mask[Ls:]  # the rows of the other frames
+        x = self.in_proj(z[:, s:].reshape(B, L - Ls, d))  # (B, L - Ls, P)
+        c = self.action_embed(a[:, s:])  # (B, T - s, P): E_a(a_j), one conditioning vector per frame
+        for i, block in enumerate(self.blocks):
+            x = block(x, c, mask, rope, prefix[i], last_only=last_only and i == len(self.blocks) - 1)
+        T_out = 1 if last_only else T - s
+        out = self.out_proj(self.norm(x)).view(B, T_out, h, w, d)  # (B, T_out, h, w, d)
         # Optional residual form: the final LayerNorm removes each token's norm, so the plain
         # predictor cannot even copy its input; z_j + delta makes "nothing moves" trivial.
-        return z + out if self.residual else out
+        return z[:, T - T_out:] + out if self.residual else out
 
 
 class ViTPredictor(nn.Module):
@@ -321,14 +372,27 @@ class ViTPredictor(nn.Module):
         self.out_proj = nn.Linear(P, d)
         self.register_buffer("mask", frame_causal_mask(cfg.frames, h * w), persistent=False)
 
-    def forward(self, z, a):
+    def forward(self, z, a, n_shared=0, last_only=False):
+        """n_shared, last_only: as AdaLNPredictor.forward (the planner's exact savings)."""
         B, T, h, w, d = z.shape
-        L = T * h * w
+        s, n, L = n_shared, h * w, T * h * w
+        mask = self.mask[:L, :L]
+        prefix = [None] * len(self.blocks)
+        if s:  # the shared frames once, from row 0
+            prefix = shared_prefix_cache(self.blocks, self.tokens(z[:1, :s], a[:1, :s], 0), mask)
+            mask = mask[s * n:]  # the rows of the other frames
+        x = self.tokens(z[:, s:], a[:, s:], s)  # (B, L - s*n, P)
+        for i, block in enumerate(self.blocks):
+            x = block(x, mask, prefix[i], n_q=n if last_only and i == len(self.blocks) - 1 else None)
+        T_out = 1 if last_only else T - s
+        return self.out_proj(self.norm(x)).view(B, T_out, h, w, d)  # (B, T_out, h, w, d)
+
+    def tokens(self, z, a, f0):
+        """z (B, T, h, w, d), a (B, T, 3) of the window's frames f0.. -> (B, T*h*w, P) input tokens."""
+        B, T, h, w, d = z.shape
         e = self.action_embed(a)[:, :, None, None, :].expand(B, T, h, w, -1)  # (B, T, h, w, E): tiled over patches
-        x = self.in_proj(torch.cat([z, e], dim=-1).reshape(B, L, -1)) + self.pos_embed[:, :L]  # (B, L, P)
-        for block in self.blocks:
-            x = block(x, self.mask[:L, :L])
-        return self.out_proj(self.norm(x)).view(B, T, h, w, d)  # (B, T, h, w, d)
+        pos = self.pos_embed[:, f0 * h * w:(f0 + T) * h * w]  # (1, T*h*w, P): those frames' positions
+        return self.in_proj(torch.cat([z, e], dim=-1).reshape(B, T * h * w, -1)) + pos  # (B, T*h*w, P)
 
 
 # -----------------------------------------------------------------------------
@@ -465,9 +529,12 @@ class WorldModel(nn.Module):
         return self.project(self.encode(frames))
 
     # --- Eq. 8: zhat_{t-K+1:t+1} = Pred'(z_{t-K:t}, E_a(a_{t-K:t})) ------------
-    def predict(self, z, a):
+    def predict(self, z, a, n_shared=0, last_only=False):
         """z (B, T, h, w, d) with T <= cfg.frames, a (B, T, 3) raw actions ->
-        zhat (B, T, h, w, d): the one-step-shifted sequence, output j predicts frame j+1."""
+        zhat (B, T, h, w, d): the one-step-shifted sequence, output j predicts frame j+1.
+        n_shared, last_only: the planner's savings (plan_rollout): only the outputs of frames
+        n_shared.. (or of the last frame) are returned, the first n_shared frames being the same
+        in every row and computed once."""
         cfg, (h, w), d = self.cfg, self.cfg.latent_grid, self.cfg.latent_dim
         if z.dim() != 5 or tuple(z.shape[2:]) != (h, w, d):
             raise ValueError(f"expected z of shape (B, T, {h}, {w}, {d}) for {cfg.variant}, got {tuple(z.shape)}; "
@@ -477,7 +544,9 @@ class WorldModel(nn.Module):
             raise ValueError(f"the predictor takes 1..{cfg.frames} frames, got {T}; raise ModelConfig(frames=...)")
         if tuple(a.shape) != (B, T, cfg.action_dim):
             raise ValueError(f"expected actions of shape ({B}, {T}, {cfg.action_dim}), got {tuple(a.shape)}")
-        return self.predictor(z, self.normalize_actions(a.to(z.dtype)))
+        if not 0 <= n_shared < T:
+            raise ValueError(f"n_shared={n_shared} must leave at least one of the {T} frames per row")
+        return self.predictor(z, self.normalize_actions(a.to(z.dtype)), n_shared, last_only)
 
     # --- Appendix, Eqs. 19-22: autoregressive rollout ---------------------------
     def rollout(self, z_context, a_context, future_actions, tbptt=False, first_pred=None):
@@ -506,6 +575,35 @@ class WorldModel(nn.Module):
                 z_next = self.predict(z_in, a_win)[:, -1]  # (B, h, w, d) = zhat_{t+j}
             preds.append(z_next)
             z_win = torch.cat([z_win[:, 1:], z_next[:, None]], dim=1)  # Eq. 22: drop the oldest, append zhat_{t+j}
+        return torch.stack(preds, dim=1)  # (B, F, h, w, d)
+
+    @torch.no_grad()
+    def plan_rollout(self, z_context, a_context, future_actions):
+        """rollout() for planning: the same zhat_{t+1..t+F} (B, F, h, w, d) up to float rounding, with
+        two savings that follow from the frame-causal mask, for a batch-1 context shared by B candidates.
+          1. Step j's window (K+1 frames) starts with K+1-j context frames whose actions are logged
+             (a_win[i] = a_{t-K+j-1+i} is a candidate's action only from i = K+1-j on): those frames
+             are the same for all candidates and run once, at batch 1 (shared_prefix_cache).
+          2. rollout() keeps only the last frame's output of every call, so the last block, the final
+             norm and out_proj run on that frame's tokens alone (last_only).
+        With K = 3, F = 8 and 4 blocks a candidate runs 86 instead of 128 frame-blocks (the last block
+        still computes q, k, v for all its frames): 1.41x fewer FLOPs for ad-e2e-jepa, 1.45x for jepa-wm
+        (`python model.py` prints both counts; tests/test_model.py checks the equality in float64)."""
+        B, n_future = future_actions.shape[:2]
+        K1 = z_context.shape[1]
+        if z_context.shape[0] != 1 or a_context.shape[0] != 1 or a_context.shape[1] != K1 - 1:
+            raise ValueError(f"plan_rollout shares ONE context over the candidates: expected z_context (1, K+1, h, w, d) "
+                             f"and a_context (1, K, 3), got {tuple(z_context.shape)} and {tuple(a_context.shape)}; "
+                             f"use rollout() for per-row contexts")
+        z_win = z_context.expand(B, *z_context.shape[1:])  # (B, K+1, h, w, d), Eq. 19
+        actions = torch.cat([a_context.expand(B, -1, -1), future_actions], dim=1)  # (B, K+F, 3)
+        preds = []
+        for j in range(1, n_future + 1):
+            a_win = actions[:, j - 1:j - 1 + K1]  # (B, K+1, 3), as in rollout()
+            n_shared = max(0, K1 - j)  # frames 0 .. K-j: context frames under logged actions
+            z_next = self.predict(z_win, a_win, n_shared, last_only=True)[:, -1]  # (B, h, w, d) = zhat_{t+j}
+            preds.append(z_next)
+            z_win = torch.cat([z_win[:, 1:], z_next[:, None]], dim=1)  # Eq. 22
         return torch.stack(preds, dim=1)  # (B, F, h, w, d)
 
     # --- loading ----------------------------------------------------------------
@@ -564,33 +662,49 @@ class WorldModel(nn.Module):
                     encoder=n(self.encoder.parameters()), projector=n(self.projector.parameters()),
                     predictor=n(self.predictor.parameters()))
 
-    def predictor_flops(self, batch=1, T=None):
-        """Analytic FLOPs of one predict() call on (batch, T) frames: 2 x MACs of every linear layer
-        plus the QK^T and AV matmuls. Attention is counted dense (SDPA computes the masked scores
-        too); elementwise work (norms, softmax, RoPE, modulate) is left out."""
+    def predictor_flops(self, batch=1, T=None, n_shared=0, last_only=False):
+        """Analytic FLOPs of one predict(z, a, n_shared, last_only) call on (batch, T) frames: 2 x MACs of
+        every linear layer plus the QK^T and AV matmuls. Attention is counted dense (SDPA computes the
+        masked scores too); elementwise work (norms, softmax, RoPE, modulate) is left out. n_shared
+        frames run once at batch 1; last_only: the last block's attention output, out-projection and
+        MLP and the final out_proj run on the last frame's tokens only (AdaLNPredictor.forward)."""
         c = self.cfg
         T = T or c.frames
         (h, w), d, P = c.latent_grid, c.latent_dim, c.pred_dim
-        L, hidden = T * h * w, int(P * c.mlp_ratio)  # tokens in the window, MLP width
-        block = 2 * L * P * (3 * P + P + 2 * hidden) + 2 * 2 * L * L * P  # qkv + proj + MLP, QK^T + AV
-        if isinstance(self.predictor, AdaLNPredictor):
-            io = 2 * T * c.action_dim * P + 2 * L * d * P + 2 * L * P * d  # E_a, in_proj, out_proj
-            block += 2 * T * P * 6 * P  # AdaLN modulation: once per frame, not per token
-        else:
-            E = c.dino_action_emb
-            io = 2 * T * c.action_dim * E + 2 * L * (d + E) * P + 2 * L * P * d
-        return batch * (io + c.pred_depth * block)
+        n, hidden, E = h * w, int(P * c.mlp_ratio), c.dino_action_emb
+        adaln = isinstance(self.predictor, AdaLNPredictor)
+
+        def block(Lq, Lk, Lo, frames):  # Lq tokens give q, k, v; Lk keys in all; Lo tokens go on
+            f = 2 * Lq * P * 3 * P + 2 * 2 * Lo * Lk * P + 2 * Lo * P * (P + 2 * hidden)  # qkv, QK^T + AV, proj + MLP
+            return f + (2 * frames * P * 6 * P if adaln else 0)  # AdaLN modulation: once per frame, not per token
+
+        def tokens_in(frames):  # E_a and in_proj of `frames` frames
+            return 2 * frames * c.action_dim * P + 2 * frames * n * d * P if adaln else \
+                2 * frames * c.action_dim * E + 2 * frames * n * (d + E) * P
+
+        s, r = n_shared, T - n_shared  # shared frames (batch 1), the row's own frames (batch `batch`)
+        shared = tokens_in(s) + c.pred_depth * block(s * n, s * n, s * n, s) if s else 0
+        last_out = n if last_only else r * n
+        own = (tokens_in(r) + (c.pred_depth - 1) * block(r * n, T * n, r * n, r)
+               + block(r * n, T * n, last_out, r) + 2 * last_out * P * d)  # ... + out_proj
+        return shared + batch * own
+
+    def plan_rollout_flops(self, batch, n_future):
+        """Analytic FLOPs of plan_rollout for `batch` candidates and n_future steps (the K+1 = cfg.frames window)."""
+        K1 = self.cfg.frames
+        return sum(self.predictor_flops(batch, K1, max(0, K1 - j), True) for j in range(1, n_future + 1))
 
 
 if __name__ == "__main__":
     K1, n_future, n_cand = 4, 8, 256
     print(f"default ModelConfig; one predictor call = batch 1, K+1={K1} frames; rollout = {n_future} steps x {n_cand} candidates")
     print(f"{'variant':12s} {'trainable':>10s} {'frozen':>8s} {'enc grid':>10s} {'latent':>9s} {'tokens':>6s} "
-          f"{'GFLOP/call':>10s} {'GFLOP/rollout':>13s}")
+          f"{'GFLOP/call':>10s} {'GFLOP/rollout':>13s} {'GFLOP/plan_rollout':>18s}")
     for variant in VARIANTS:
         cfg = ModelConfig(variant=variant)
         model = WorldModel(cfg)
         pc, (Hp, Wp), (h, w) = model.param_count(), cfg.grid, cfg.latent_grid
         call, roll = model.predictor_flops(1, K1), n_future * model.predictor_flops(n_cand, K1)
         print(f"{variant:12s} {pc['trainable'] / 1e6:9.3f}M {pc['frozen'] / 1e6:7.3f}M {f'{Hp}x{Wp}x{cfg.enc_dim}':>10s} "
-              f"{f'{h}x{w}x{cfg.latent_dim}':>9s} {K1 * h * w:6d} {call / 1e9:10.4f} {roll / 1e9:13.1f}")
+              f"{f'{h}x{w}x{cfg.latent_dim}':>9s} {K1 * h * w:6d} {call / 1e9:10.4f} {roll / 1e9:13.1f} "
+              f"{model.plan_rollout_flops(n_cand, n_future) / 1e9:18.1f}")

@@ -8,7 +8,9 @@ For every test scene, with no driving policy at all:
   1. encode the K+1 context frames and the goal frame I_{t+F} into latents z;
   2. take N candidates from the trajectory vocabulary (sorted by angle, evenly subsampled)
      and turn each candidate's poses into actions (Eq. 3);
-  3. roll the world model out F steps for all candidates in one batch (sliding K+1 window);
+  3. roll the world model out F steps for all candidates in one batch (sliding K+1 window;
+     model.plan_rollout: the frames all candidates share run once, and only the last frame's
+     output is computed -- the same numbers as model.rollout up to float rounding, ~1.4x faster);
   4. cost C^i = || z_{t+F} - zhat^i_{t+F} ||^2 (Eq. 13); pick the argmin (Eq. 14).
 Then score the pick with metrics.py (EPDMS and sub-metrics), the final-pose errors, the hit
 rate of the ground truth among the candidates (Eqs. 27-28) and the planning time. Reference rows
@@ -72,10 +74,12 @@ def scene_frames(ds, i):
 
 
 @torch.no_grad()
-def plan_costs(model, frames, a_hist, cand_poses, batch=256):
+def plan_costs(model, frames, a_hist, cand_poses, batch=256, plain=False):
     """Eq. 13 for every candidate of one scene.
     frames: (K+2, H, W, 3) uint8 -- the K+1 context frames then the goal frame I_{t+F}
-    a_hist: (K, 3) logged actions a_{t-K..t-1}; cand_poses: (N, F, 3). Returns costs (N,)."""
+    a_hist: (K, 3) logged actions a_{t-K..t-1}; cand_poses: (N, F, 3). Returns costs (N,).
+    plain: roll out with model.rollout (no shared-frame cache, every frame's output), the planner
+    before plan_rollout existed: bit-identical to its numbers, ~1.4x slower."""
     dev = model.action_mean.device
     x = torch.from_numpy(frames).to(dev).permute(0, 3, 1, 2)[None]         # (1, K+2, 3, H, W)
     z = model.embed(x)                                                      # (1, K+2, h, w, d)
@@ -84,7 +88,7 @@ def plan_costs(model, frames, a_hist, cand_poses, batch=256):
     acts = torch.from_numpy(candidate_actions(cand_poses)).float().to(dev)  # (N, F, 3)
     costs = []
     for i in range(0, len(acts), batch):
-        z_hat = model.rollout(z_ctx, a_ctx, acts[i:i + batch])              # (n, F, h, w, d)
+        z_hat = (model.rollout if plain else model.plan_rollout)(z_ctx, a_ctx, acts[i:i + batch])  # (n, F, h, w, d)
         diff = z_hat[:, -1] - z_goal                                         # zhat^i_{t+F} - z_{t+F}
         costs.append(diff.flatten(1).pow(2).sum(1))                          # Eq. 13
     return torch.cat(costs).float().cpu().numpy()
@@ -210,10 +214,14 @@ def parse_args(argv=None):
                     help="diagnostic only: on N scenes (of those with goals > 10 m), learned vs perfect cost of the "
                          "ground-truth path scaled by 0.5..1.5 (does the model know how far a candidate goes?)")
     ap.add_argument("--dtype", default="bf16", choices=("bf16", "fp32"), help="rollout precision (autocast)")
+    ap.add_argument("--plain-rollout", action="store_true",
+                    help="plan with model.rollout instead of model.plan_rollout (no shared-frame cache, no "
+                         "last-frame-only block): same costs up to float rounding, ~1.4x slower; reproduces "
+                         "plan numbers made before plan_rollout existed bit for bit")
     ap.add_argument("--compile", action="store_true",
-                    help="torch.compile the predictor (fuses its elementwise work; on 2 CPU cores ~1.5x faster "
-                         "planning after a one-off compile of ~35-45 s, ~5 s with a warm cache; needs a C++ "
-                         "compiler on CPU; not bit-identical to eager)")
+                    help="torch.compile the predictor (fuses its elementwise work; faster planning after a "
+                         "one-off compile of its 8 graphs, minutes on 2 CPU cores, seconds with a warm cache; "
+                         "needs a C++ compiler on CPU; not bit-identical to eager)")
     return ap.parse_args(argv)
 
 
@@ -239,11 +247,15 @@ if __name__ == "__main__":
     variant = model.cfg.variant
     if args.compile:
         # The predictor is called 8 times per scene on (B, K+1, h, w, d) windows, B = --batch and
-        # the remainder of the N+1 candidates (256 and 1 at N = 256): two shapes, compiled once
-        # each on the first scene, then reused. At the toy's width (128) its matmuls are small
-        # and the elementwise work between them (LayerNorm, AdaLN modulation, RoPE, GELU,
-        # residual gates) dominates the time; the compiler fuses it. The first scene pays the compile (excluded from the median
-        # time: the first two scenes are warm-up).
+        # the remainder of the N+1 candidates (256 and 1 at N = 256): two shapes, and with
+        # plan_rollout four call signatures each (n_shared = 3, 2, 1, 0; --plain-rollout: one), so
+        # 8 graphs, compiled on the first scene, then reused (and kept in inductor's disk cache).
+        # Dynamo gives up on a function after recompile_limit graphs (8), so it is raised.
+        # At the toy's width (128) the matmuls are small and the elementwise work between them
+        # (LayerNorm, AdaLN modulation, RoPE, GELU, residual gates) dominates the time; the
+        # compiler fuses it. The first scene pays the compile (excluded from the median time:
+        # the first two scenes are warm-up).
+        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 16)
         model.predictor = torch.compile(model.predictor)
     # bf16 matmuls: 2.5x faster planning on this CPU (AMX) and on GPUs; --dtype fp32 to compare.
     autocast = torch.autocast("cuda" if device.startswith("cuda") else "cpu", dtype=torch.bfloat16,
@@ -261,7 +273,7 @@ if __name__ == "__main__":
     print(f"planning with {variant} ({ckpt_path}) on {len(scenes)} {args.split} scenes, {len(vocab)} candidates, {device}")
 
     # --- the world model plans ---------------------------------------------------------------
-    picks, ranks, times, all_costs = {}, {}, [], {}
+    picks, sels, ranks, times, all_costs = {}, {}, {}, [], {}
     run_dir = os.path.dirname(ckpt_path)
     viz_scenes = set(scenes[np.linspace(0, len(scenes) - 1, args.viz).astype(int)]) if args.viz else set()
     for n, i in enumerate(scenes):
@@ -269,13 +281,13 @@ if __name__ == "__main__":
         cand = np.concatenate([vocab, ds.poses[i, K + 1:][None]])             # + ground truth (hit rate)
         t0 = time.perf_counter()
         with autocast:
-            costs = plan_costs(model, frames, ds.actions[i, :K], cand, args.batch)
+            costs = plan_costs(model, frames, ds.actions[i, :K], cand, args.batch, args.plain_rollout)
         sel = int(np.argmin(costs[:-1]))                                      # Eq. 14 over V_sampled
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         if n >= 2:
             times.append(time.perf_counter() - t0)                            # median after warm-up
-        picks[i], all_costs[i] = vocab[sel], costs
+        picks[i], sels[i], all_costs[i] = vocab[sel], sel, costs
         ranks[i] = int((costs[:-1] <= costs[-1]).sum())                       # Eq. 27: ties count against
         if i in viz_scenes:
             viz(ds, i, vocab, costs[:-1], vocab[sel], os.path.join(run_dir, f"plan_viz_{i}.png"))
@@ -313,6 +325,10 @@ if __name__ == "__main__":
               f"{len(ps)} scenes): {results['cost_rank_corr']:.3f}")
 
     results.update(vocab=len(vocab), model=variant, ckpt=ckpt_path, split=args.split, device=device, dtype=args.dtype,
+                   rollout="plain" if args.plain_rollout else "plan_rollout",
+                   # per scene: the picked vocabulary index and the ground truth's rank (compare two runs)
+                   per_scene=dict(scene=[int(i) for i in scenes], pick=[sels[i] for i in scenes],
+                                  gt_rank=[ranks[i] for i in scenes]),
                    baselines=base)
     table([(variant + (" + rollout" if ckpt["config"]["rollout"] else ""), results)] + list(base.items()),
           f"zero-shot planning, {args.split} split, {len(vocab)} candidates ({device})")

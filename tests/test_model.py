@@ -203,11 +203,20 @@ def test_every_variant_forward_backward(variant):
 
 def test_predictor_flops_match_torch_counter():
     for variant in VARIANTS:
-        m = tiny(variant).eval()
+        m = tiny(variant, pred_depth=2).eval()
         z, a = latents(m, B=2, T=3)
         with sdpa_kernel(SDPBackend.MATH), FlopCounterMode(display=False) as counter:  # MATH: attention as bmm
             m.predict(z, a)
         assert counter.get_total_flops() == m.predictor_flops(2, 3), variant
+        # the planner's calls (a shared prefix at batch 1, the last frame only) and a whole plan_rollout
+        for n_shared, last_only in ((1, False), (0, True), (2, True)):
+            with torch.no_grad(), sdpa_kernel(SDPBackend.MATH), FlopCounterMode(display=False) as counter:
+                m.predict(z, a, n_shared, last_only)
+            assert counter.get_total_flops() == m.predictor_flops(2, 3, n_shared, last_only), (variant, n_shared)
+        zc, ac = latents(m, B=1, T=4)
+        with sdpa_kernel(SDPBackend.MATH), FlopCounterMode(display=False) as counter:
+            m.plan_rollout(zc, ac[:, :3], torch.randn(3, 6, 3))
+        assert counter.get_total_flops() == m.plan_rollout_flops(3, 6), variant
 
 
 def test_rollout_windows_and_batched_equals_loop():
@@ -226,6 +235,28 @@ def test_rollout_windows_and_batched_equals_loop():
         assert torch.allclose(out[:, 0], s1, atol=1e-6) and torch.allclose(out[:, 1], s2, atol=1e-5)
         first = torch.randn(5, 2, 4, 8)
         assert torch.equal(m.rollout(z, a_ctx, fut, first_pred=first)[:, 0], first)
+
+
+@pytest.mark.parametrize("variant,residual", [(v, False) for v in VARIANTS] + [("ad-e2e-jepa", True)])
+def test_plan_rollout_equals_rollout(variant, residual):
+    """The planner's savings (shared frames once at batch 1 as a KV cache, last frame only) change
+    no number: in float64 plan_rollout equals rollout, over F = 8 > K+1 steps (every n_shared 3..0)."""
+    m = tiny(variant, adaln_init="small", pred_residual=residual, pred_depth=2).double().eval()
+    z, a = latents(m, B=1, T=4, seed=3)
+    z, a = z.double(), a.double()
+    fut = torch.randn(6, 8, 3, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    with torch.no_grad():
+        ref, fast = m.rollout(z, a[:, :3], fut), m.plan_rollout(z, a[:, :3], fut)
+        assert fast.shape == ref.shape == (6, 8, *m.cfg.latent_grid, m.cfg.latent_dim)
+        assert torch.allclose(fast, ref, rtol=0, atol=1e-10) and ref[:, -1].std() > 0.1
+        # predict itself: rows that share their first 2 frames -> the outputs of frames 2.. / of the last
+        zb = torch.cat([z.expand(6, -1, -1, -1, -1)[:, :2], torch.randn(6, 2, *z.shape[2:], dtype=torch.float64)], 1)
+        ab = torch.cat([a.expand(6, -1, -1)[:, :2], fut[:, :2]], 1)
+        full = m.predict(zb, ab)
+        assert torch.allclose(m.predict(zb, ab, n_shared=2), full[:, 2:], atol=1e-10)
+        assert torch.allclose(m.predict(zb, ab, last_only=True), full[:, -1:], atol=1e-10)
+    with pytest.raises(ValueError, match="ONE context"):
+        m.plan_rollout(z.expand(2, -1, -1, -1, -1), a[:, :3], fut[:2])
 
 
 def test_rollout_tbptt():

@@ -35,6 +35,8 @@ class OracleWM(torch.nn.Module):
         out[:, :, 0, 0] = torch.from_numpy(poses).float()
         return out
 
+    plan_rollout = rollout                                  # plan_costs' default path
+
 
 def test_oracle_world_model_finds_the_ground_truth(tiny_data):
     ds = D.Dataset(tiny_data, "test")
