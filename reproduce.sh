@@ -36,8 +36,14 @@ PLAN_DENSE=${PLAN_DENSE:-20}
 SWEEP_SCENES=${SWEEP_SCENES:-25}
 OUT=${OUT:-out/repro}
 mkdir -p "$OUT" results
+# The README's Results were planned with the plain rollout (model.rollout), before plan.py's
+# default became the cached plan_rollout (same numbers up to bf16 rounding, ~1.4x faster): keep
+# it, so that this script regenerates those numbers bit for bit. PLAN="" bash reproduce.sh (into
+# a new OUT) plans with plan.py's default instead.
+read -r -a PLAN <<< "${PLAN---plain-rollout}"
 # The knobs are part of what $OUT holds: reusing it with other values would mix two experiments.
 knobs="BASE_STEPS=$BASE_STEPS PLAN_DENSE=$PLAN_DENSE SWEEP_SCENES=$SWEEP_SCENES"
+[[ "${PLAN[*]-}" == "--plain-rollout" ]] || knobs="$knobs PLAN=${PLAN[*]-}"   # recorded when not the default
 if [[ -f "$OUT/knobs" && "$(cat "$OUT/knobs")" != "$knobs" ]]; then
   echo "error: $OUT was made with $(cat "$OUT/knobs"), this run has $knobs: pass another OUT=... or delete $OUT" >&2
   exit 1
@@ -64,7 +70,7 @@ python data.py                                              # builds data/toy if
 for m in lewm dino-wm jepa-wm ad-e2e-jepa; do
   train "$m-$BASE_STEPS-s0" --model "$m" --max-steps "$BASE_STEPS" --eval-interval "$BASE_STEPS"
   once "$OUT/$m-$BASE_STEPS-s0/plan_vocab256_test.json" \
-    python plan.py --ckpt "$OUT/$m-$BASE_STEPS-s0/ckpt.pt" --vocab 256 --scenes "$PLAN_DENSE" --perfect-scenes 5
+    python plan.py "${PLAN[@]}" --ckpt "$OUT/$m-$BASE_STEPS-s0/ckpt.pt" --vocab 256 --scenes "$PLAN_DENSE" --perfect-scenes 5
 done
 # Table 1 main rows and the SIGReg ablation, SEEDS seeds each, the whole test split.
 for seed in $(seq 0 $((SEEDS - 1))); do
@@ -75,17 +81,17 @@ for seed in $(seq 0 $((SEEDS - 1))); do
     --seed "$seed"
   train "ad-e2e-jepa-nosigreg-s$seed" --no-sigreg --max-steps 500 --eval-interval 250 --seed "$seed"
   for run in ad-e2e-jepa ad-e2e-jepa-rollout ad-e2e-jepa-nosigreg; do
-    once "$OUT/$run-s$seed/plan_vocab256_test.json" python plan.py --ckpt "$OUT/$run-s$seed/ckpt.pt" --vocab 256
+    once "$OUT/$run-s$seed/plan_vocab256_test.json" python plan.py "${PLAN[@]}" --ckpt "$OUT/$run-s$seed/ckpt.pt" --vocab 256
   done
 done
 # Table 1 at a matched budget, last row: the default on the matched rows' scenes (the same
 # training wall time as one 300-step dense run).
 once "$OUT/ad-e2e-jepa-s0/plan_vocab256_test$PLAN_DENSE.json" \
-  python plan.py --ckpt "$OUT/ad-e2e-jepa-s0/ckpt.pt" --vocab 256 --scenes "$PLAN_DENSE" --perfect-scenes 5
+  python plan.py "${PLAN[@]}" --ckpt "$OUT/ad-e2e-jepa-s0/ckpt.pt" --vocab 256 --scenes "$PLAN_DENSE" --perfect-scenes 5
 # Table 1, lower part: more candidates for the default model (seed 0), on SWEEP_SCENES scenes.
 for n in 256 512 1024 2048 4096 8192; do
   once "$OUT/ad-e2e-jepa-sweep-s0/plan_vocab${n}_test.json" \
-    python plan.py --ckpt "$OUT/ad-e2e-jepa-s0/ckpt.pt" --vocab "$n" --scenes "$SWEEP_SCENES" --perfect-scenes 0
+    python plan.py "${PLAN[@]}" --ckpt "$OUT/ad-e2e-jepa-s0/ckpt.pt" --vocab "$n" --scenes "$SWEEP_SCENES" --perfect-scenes 0
 done
 # Table 3: transfer, both arms, SEEDS seeds each (rerun if an earlier pass used another SEEDS).
 for arm in pretrained random; do

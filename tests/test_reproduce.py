@@ -2,7 +2,8 @@
 
 What is checked is the script's own logic, which a 2-4 h run would otherwise be the first to
 exercise: every checkpoint a command reads is trained earlier in the script; a rerun skips what
-finished and resumes what was interrupted; changed knobs are refused; and the transfer arms rerun
+finished and resumes what was interrupted; changed knobs (PLAN, the planner flags, included) are
+refused; the plans use --plain-rollout unless PLAN says otherwise; and the transfer arms rerun
 when SEEDS changes.
 """
 import json
@@ -62,6 +63,8 @@ def test_fresh_run_order_and_dependencies(tmp_path):
         for run in ("ad-e2e-jepa", "ad-e2e-jepa-rollout", "ad-e2e-jepa-nosigreg"):
             assert names[f"{run}-s{s}"] == str(s)
     assert all(flag(c, "--seeds") == "2" for c in calls if c[0] == "transfer.py")
+    # the README's Results were planned with the plain rollout: every plan regenerates them so
+    assert all("--plain-rollout" in c for c in calls if c[0] == "plan.py")
 
 
 def test_rerun_skips_finished_and_resumes_interrupted(tmp_path):
@@ -99,3 +102,8 @@ def test_changed_knobs_are_refused(tmp_path):
     r, calls = run_script(tmp_path, out, PLAN_DENSE="10")
     assert r.returncode != 0 and "PLAN_DENSE=20" in r.stderr and "another OUT" in r.stderr
     assert calls == []                                   # refused before running anything
+    # PLAN="" (plan.py's default planner) is another experiment too; in a new folder it plans without the flag
+    r, calls = run_script(tmp_path, out, PLAN="")
+    assert r.returncode != 0 and "PLAN=" in r.stderr and calls == []
+    r, calls = run_script(tmp_path, tmp_path / "repro-cached", PLAN="")
+    assert r.returncode == 0 and not any("--plain-rollout" in c for c in calls)
