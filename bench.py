@@ -112,7 +112,8 @@ def main():
             if variant == "jepa-wm" and n > args.dense_max:
                 continue
             time_plan(variant, m, n)
-        time_plan(f"{variant} (plain rollout)", m, vocab[0], plain=True)
+        if variant != "jepa-wm" or vocab[0] <= args.dense_max:
+            time_plan(f"{variant} (plain rollout)", m, vocab[0], plain=True)
     # --- where the eager rollout's time goes: self time per aten op, the top ones --------------
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
@@ -147,9 +148,10 @@ def main():
     t_dense = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "jepa-wm"}
     t_comp = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "ad-e2e-jepa (compiled)"}
     t_plain = {r["model"][:-len(" (plain rollout)")]: r["time_s"] for r in plan_rows if r["model"].endswith("(plain rollout)")}
-    res["plan_rollout_speedup"] = {v: t_plain[v] / next(r["time_s"] for r in plan_rows if r["model"] == v and
-                                                         r["vocab"] == vocab[0]) for v in t_plain}
-    res["speedup_vs_jepa_wm_plain"] = t_plain["jepa-wm"] / t_plain["ad-e2e-jepa"]
+    t_first = {r["model"]: r["time_s"] for r in plan_rows if r["vocab"] == vocab[0]}
+    res["plan_rollout_speedup"] = {v: t_plain[v] / t_first[v] for v in t_plain}
+    if "jepa-wm" in t_plain:
+        res["speedup_vs_jepa_wm_plain"] = t_plain["jepa-wm"] / t_plain["ad-e2e-jepa"]
     if t_comp:
         res["compile_speedup"] = {n: t_ad[n] / t_comp[n] for n in t_comp if n in t_ad}
     res["speedup_vs_jepa_wm"] = {n: t_dense[n] / t_ad[n] for n in t_dense if n in t_ad}
@@ -179,7 +181,7 @@ def main():
     res["peak_memory_mb"] = (torch.cuda.max_memory_allocated() / 2 ** 20 if dev.startswith("cuda")
                              else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
     print(f"speedup over jepa-wm: " + ", ".join(f"N={n}: {s:.1f}x" for n, s in res["speedup_vs_jepa_wm"].items())
-          + f" (both with model.rollout: {res['speedup_vs_jepa_wm_plain']:.1f}x)")
+          + (f" (both with model.rollout: {res['speedup_vs_jepa_wm_plain']:.1f}x)" if "jepa-wm" in t_plain else ""))
     print(f"plan_rollout vs rollout at N={vocab[0]}: " + ", ".join(f"{v} {s:.2f}x" for v, s in res["plan_rollout_speedup"].items()))
     if t_comp:
         print(f"compiled vs eager: " + ", ".join(f"N={n}: {s:.2f}x" for n, s in res["compile_speedup"].items()))
