@@ -549,7 +549,7 @@ class WorldModel(nn.Module):
         return self.predictor(z, self.normalize_actions(a.to(z.dtype)), n_shared, last_only)
 
     # --- Appendix, Eqs. 19-22: autoregressive rollout ---------------------------
-    def rollout(self, z_context, a_context, future_actions, tbptt=False, first_pred=None):
+    def rollout(self, z_context, a_context, future_actions, tbptt=False, first_pred=None, shared_context=False):
         """z_context (B|1, K+1, h, w, d) = z_{t-K..t}; a_context (B|1, K, 3) = a_{t-K..t-1};
         future_actions (B, F, 3) = a_t..a_{t+F-1}. Returns zhat_{t+1..t+F} (B, F, h, w, d).
 
@@ -557,6 +557,7 @@ class WorldModel(nn.Module):
         tbptt: detach the window before every predictor call but the first (Eq. 21), so step j's
         output has gradient through its own call only. first_pred (B, h, w, d): use it as
         zhat_{t+1} instead of calling the predictor (train.py reuses the teacher-forced window, Eq. 20).
+        shared_context: the planner's savings, see plan_rollout (which checks its batch-1 context).
         """
         B, n_future = future_actions.shape[:2]
         K1 = z_context.shape[1]  # K+1 frames per window
@@ -572,7 +573,10 @@ class WorldModel(nn.Module):
             else:
                 a_win = actions[:, j - 1:j - 1 + K1]  # (B, K+1, 3): a_{t-K+j-1}..a_{t+j-1}, the last one leaves the last frame
                 z_in = z_win.detach() if (tbptt and j > 1) else z_win  # Eq. 21: sg(window) after the first call
-                z_next = self.predict(z_in, a_win)[:, -1]  # (B, h, w, d) = zhat_{t+j}
+                if shared_context:  # plan_rollout: frames 0 .. K-j are context frames under logged actions
+                    z_next = self.predict(z_in, a_win, max(0, K1 - j), last_only=True)[:, -1]  # (B, h, w, d)
+                else:
+                    z_next = self.predict(z_in, a_win)[:, -1]  # (B, h, w, d) = zhat_{t+j}
             preds.append(z_next)
             z_win = torch.cat([z_win[:, 1:], z_next[:, None]], dim=1)  # Eq. 22: drop the oldest, append zhat_{t+j}
         return torch.stack(preds, dim=1)  # (B, F, h, w, d)
@@ -589,22 +593,11 @@ class WorldModel(nn.Module):
         With K = 3, F = 8 and 4 blocks a candidate runs 86 instead of 128 frame-blocks (the last block
         still computes q, k, v for all its frames): 1.41x fewer FLOPs for ad-e2e-jepa, 1.45x for jepa-wm
         (`python model.py` prints both counts; tests/test_model.py checks the equality in float64)."""
-        B, n_future = future_actions.shape[:2]
-        K1 = z_context.shape[1]
-        if z_context.shape[0] != 1 or a_context.shape[0] != 1 or a_context.shape[1] != K1 - 1:
+        if z_context.shape[0] != 1 or a_context.shape[0] != 1 or a_context.shape[1] != z_context.shape[1] - 1:
             raise ValueError(f"plan_rollout shares ONE context over the candidates: expected z_context (1, K+1, h, w, d) "
                              f"and a_context (1, K, 3), got {tuple(z_context.shape)} and {tuple(a_context.shape)}; "
                              f"use rollout() for per-row contexts")
-        z_win = z_context.expand(B, *z_context.shape[1:])  # (B, K+1, h, w, d), Eq. 19
-        actions = torch.cat([a_context.expand(B, -1, -1), future_actions], dim=1)  # (B, K+F, 3)
-        preds = []
-        for j in range(1, n_future + 1):
-            a_win = actions[:, j - 1:j - 1 + K1]  # (B, K+1, 3), as in rollout()
-            n_shared = max(0, K1 - j)  # frames 0 .. K-j: context frames under logged actions
-            z_next = self.predict(z_win, a_win, n_shared, last_only=True)[:, -1]  # (B, h, w, d) = zhat_{t+j}
-            preds.append(z_next)
-            z_win = torch.cat([z_win[:, 1:], z_next[:, None]], dim=1)  # Eq. 22
-        return torch.stack(preds, dim=1)  # (B, F, h, w, d)
+        return self.rollout(z_context, a_context, future_actions, shared_context=True)
 
     # --- loading ----------------------------------------------------------------
     @staticmethod
