@@ -152,9 +152,13 @@ def table(rows, title):
               + f" {r['epdms']:6.1f}")
 
 
-def summarize(ds, scenes, picks, gt_rank=None, times=None):
-    """Score picked plans {scene: (8, 3)} with metrics.py; EC against the previous scene's pick."""
-    per, built = [], {}
+def summarize(ds, scenes, picks, gt_rank=None, times=None, built=None):
+    """Score picked plans {scene: (8, 3)} with metrics.py; EC against the previous scene's pick.
+    built: a dict of ScoringScenes to reuse across calls (plan.py scores the learned model and
+    every reference row on the same scenes: the scenes, their lane arrays and the logged
+    expert's scores for the human filter are then built once instead of once per row)."""
+    per = []
+    built = {} if built is None else built
 
     def scene(j):
         if j not in built:
@@ -274,6 +278,7 @@ if __name__ == "__main__":
 
     # --- the world model plans ---------------------------------------------------------------
     picks, sels, ranks, times, all_costs = {}, {}, {}, [], {}
+    built = {}                                       # ScoringScenes shared by every summarize()
     run_dir = os.path.dirname(ckpt_path)
     viz_scenes = set(scenes[np.linspace(0, len(scenes) - 1, args.viz).astype(int)]) if args.viz else set()
     for n, i in enumerate(scenes):
@@ -293,20 +298,20 @@ if __name__ == "__main__":
             viz(ds, i, vocab, costs[:-1], vocab[sel], os.path.join(run_dir, f"plan_viz_{i}.png"))
         if (n + 1) % 100 == 0:
             print(f"  {n + 1}/{len(scenes)} scenes")
-    results = summarize(ds, scenes, picks, ranks, times)
+    results = summarize(ds, scenes, picks, ranks, times, built)
 
     # --- reference rows ----------------------------------------------------------------------
     rng = np.random.default_rng(args.seed)
     base = {}
     gt_end = ds.poses[scenes, -1]
     d_end = np.linalg.norm(vocab[None, :, -1, :2] - gt_end[:, None, :2], axis=-1)  # (S, N)
-    base["pose oracle"] = summarize(ds, scenes, {i: vocab[j] for i, j in zip(scenes, d_end.argmin(1))})
+    base["pose oracle"] = summarize(ds, scenes, {i: vocab[j] for i, j in zip(scenes, d_end.argmin(1))}, built=built)
     cv = {}
     for i in scenes:   # constant velocity: repeat the last logged action a_{t-1}
         a = np.repeat(ds.actions[i, K - 1][None], F, axis=0)
         cv[i] = D.poses_from_actions(a[None])[0]
-    base["constant velocity"] = summarize(ds, scenes, cv)
-    base["random candidate"] = summarize(ds, scenes, {i: vocab[rng.integers(len(vocab))] for i in scenes})
+    base["constant velocity"] = summarize(ds, scenes, cv, built=built)
+    base["random candidate"] = summarize(ds, scenes, {i: vocab[rng.integers(len(vocab))] for i in scenes}, built=built)
     if args.perfect_scenes > 0:
         ps = evenly_spaced(scenes, args.perfect_scenes)
         pp, pr, rho = {}, {}, []
@@ -316,8 +321,8 @@ if __name__ == "__main__":
                 c = perfect_costs(model, ds, i, cand)
             pp[i], pr[i] = vocab[int(np.argmin(c[:-1]))], int((c[:-1] <= c[-1]).sum())
             rho.append(rank_corr(all_costs[i], c))
-        base[f"perfect world model ({len(ps)} sc.)"] = summarize(ds, ps, pp, pr)
-        base[f"learned model, same {len(ps)} sc."] = summarize(ds, ps, picks, ranks)
+        base[f"perfect world model ({len(ps)} sc.)"] = summarize(ds, ps, pp, pr, built=built)
+        base[f"learned model, same {len(ps)} sc."] = summarize(ds, ps, picks, ranks, built=built)
         # The diagnostic that says WHY a model plans as it does: does it order the candidates as
         # the true futures do? 1 = the perfect model's ranking, 0 = unrelated.
         results["cost_rank_corr"] = float(np.mean(rho))

@@ -420,8 +420,11 @@ if __name__ == "__main__":
     init = None
     if args.init and ckpt is None:
         # Fine-tuning: every weight (encoder, projector, predictor, action statistics) from another
-        # run, trained on the same data; optimizer, step and LR schedule start afresh. The typical
-        # use: a cheap single-step model, then a short --rollout phase (README Findings).
+        # run; optimizer, step and LR schedule start afresh. The typical uses: a cheap single-step
+        # model, then a short --rollout phase (README Findings); or a model trained on a smaller
+        # dataset, continued on a larger one of the same world (same image size). The action
+        # statistics always come from the --init checkpoint, not from --data: the weights were
+        # trained to read actions normalized by them, so recomputing them would shift every input.
         if args.encoder:
             sys.exit("error: --init and --encoder conflict: the --init checkpoint already carries its encoder")
         try:
@@ -433,10 +436,13 @@ if __name__ == "__main__":
         if init_model != args.model:
             sys.exit(f"error: --init {args.init} is a {init_model} model, this run is --model {args.model}: "
                      f"pass --model {init_model}")
-        if init_hash != data_hash:
-            sys.exit(f"error: --init {args.init} was trained on data {init_hash}, {args.data} is {data_hash}: "
-                     f"fine-tune on the data it was trained on (its action statistics come with it)")
         mcfg = ModelConfig(**init_mcfg)
+        if (mcfg.img_h, mcfg.img_w) != (H_img, W_img):
+            sys.exit(f"error: --init {args.init} was trained on {mcfg.img_h}x{mcfg.img_w} images, {args.data} has "
+                     f"{H_img}x{W_img}: fine-tune on data rendered at the same size (data.py --height/--width)")
+        if init_hash != data_hash:
+            print0(f"note: --init {args.init} was trained on other data ({init_hash}); continuing on "
+                   f"{args.data} ({data_hash}) with the init checkpoint's action statistics")
     model = WorldModel(mcfg).to(device)
     if args.encoder:
         # A pretrained encoder (pretrain.py) replaces the random one; it stays frozen. Its weights

@@ -67,6 +67,20 @@ def test_batched_planning_equals_one_by_one(tiny_data):
     assert np.allclose(a, b, rtol=1e-4, atol=1e-5) and np.std(a) > 0
 
 
+def test_summarize_with_a_shared_scene_cache_equals_fresh_scenes(tiny_data):
+    # plan.py scores its rows against one cache of ScoringScenes (the expert's human-filter
+    # scores cached inside them); every row must score as if its scenes were built afresh.
+    ds = D.Dataset(tiny_data, "test", load_frames=False)
+    vocab = D.subsample_vocab(D.load_vocab(tiny_data), 16)
+    rng = np.random.default_rng(0)
+    scenes = np.arange(len(ds))
+    rows = [{int(i): vocab[rng.integers(len(vocab))] for i in scenes} for _ in range(3)]
+    built = {}
+    shared = [P.summarize(ds, scenes, r, built=built) for r in rows]
+    assert shared == [P.summarize(ds, scenes, r) for r in rows]
+    assert len(built) >= len(scenes) and shared[0] != shared[1]
+
+
 def test_candidate_actions_round_trip():
     V = np.cumsum(np.random.default_rng(0).normal(size=(4, D.F, 3)) * [2, .3, .05], axis=1)
     assert np.allclose(D.poses_from_actions(P.candidate_actions(V)), V)

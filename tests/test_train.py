@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+import data as D
 import train as TR
 from model import ModelConfig, WorldModel
 
@@ -168,6 +169,26 @@ def test_init_starts_from_another_runs_weights(tiny_data, tmp_path):
     r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--warm-steps", "5", "--data", tiny_data,
                         "--out", out, "--name", "e"], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode != 0 and "add --rollout" in r.stderr
+
+
+def test_init_on_other_data_keeps_the_init_action_statistics(tiny_ckpt, tmp_path):
+    # Continuing on a larger dataset of the same world (README: 144 -> 288 maps): the weights
+    # were trained on actions normalized by the init's statistics, so those travel with them,
+    # even though the new data's own statistics differ; another image size is refused.
+    out, a_ckpt = str(tmp_path), tiny_ckpt
+    other, small = str(tmp_path / "other"), str(tmp_path / "small")
+    D.build_dataset(other, D.DataConfig.tiny(seed=1), workers=1, verbose=False)
+    cfg = D.DataConfig.tiny(seed=1)
+    cfg.camera.height, cfg.camera.width = 32, 64
+    D.build_dataset(small, cfg, workers=1, verbose=False)
+    r = run_train(other, out, "--max-steps", "2", "--name", "b", "--init", a_ckpt)
+    assert "trained on other data" in r.stdout
+    a, b = torch.load(a_ckpt, weights_only=False)["model"], history(out, "b")["model"]
+    own = torch.from_numpy(D.Dataset(other, "train", load_frames=False).actions.reshape(-1, 3)).float().mean(0)
+    assert torch.equal(a["action_mean"], b["action_mean"]) and not torch.allclose(own, a["action_mean"], atol=1e-4)
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--init", a_ckpt, "--data", small,
+                        "--out", out, "--name", "c"], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode != 0 and "32x64" in r.stderr and "same size" in r.stderr
 
 
 def test_bad_flags(tiny_data, tmp_path):
