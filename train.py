@@ -148,11 +148,15 @@ def encode_frames(model, frames, device, cache_dir=None, chunk=256):
         path = os.path.join(cache_dir, f"enc_{h.hexdigest()[:16]}.pt")
         if os.path.exists(path):
             return torch.load(path)
-    out = []
+    # Filled in place, chunk by chunk: a list of chunks and a torch.cat would hold every feature
+    # twice at the end (at 288 training maps: 2 x 13.7 GB, more than the machine has).
+    out = None
     for i in range(0, len(frames), chunk):
         x = torch.from_numpy(frames[i:i + chunk]).to(device).permute(0, 3, 1, 2)   # (n, 3, H, W) uint8
-        out.append(model.encode(x[:, None]).squeeze(1).float().cpu())             # (n, Hp, Wp, D)
-    out = torch.cat(out)
+        f = model.encode(x[:, None]).squeeze(1).float().cpu()                     # (n, Hp, Wp, D)
+        if out is None:
+            out = torch.empty((len(frames), *f.shape[1:]))                        # (N, Hp, Wp, D)
+        out[i:i + len(f)] = f
     if path is not None:
         os.makedirs(cache_dir, exist_ok=True)
         save_atomic(out, path)
@@ -495,6 +499,9 @@ if __name__ == "__main__":
         if ddp and master:
             dist.barrier()
         print0(f"encoded {len(train_ds.frames) + len(val_ds.frames)} frames with the frozen encoder in {time.time() - t0:.1f}s")
+        # From here on the features stand in for the frames, which only lewm reads: let the
+        # training frames go (5 GB of RAM at 288 maps, next to 13.7 GB of features).
+        train_ds.frames = None
     train_feats, val_feats = feats.get("train"), feats.get("val")
     autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.startswith("cuda") else torch.autocast("cpu", enabled=False)
 
