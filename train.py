@@ -404,8 +404,9 @@ if __name__ == "__main__":
     # --- model -----------------------------------------------------------------------------
     H_img, W_img = train_ds.frames.shape[1:3]
     mcfg = ModelConfig(variant=args.model, img_h=H_img, img_w=W_img)
-    for k, v in (("pred_depth", args.pred_depth), ("pred_dim", args.pred_dim), ("adaln_init", args.adaln_init),
-                 ("pred_residual", args.pred_residual or None)):
+    arch = (("pred_depth", args.pred_depth), ("pred_dim", args.pred_dim), ("adaln_init", args.adaln_init),
+            ("pred_residual", args.pred_residual or None))  # architecture flags; None = model.py's default
+    for k, v in arch:
         if v is not None:
             setattr(mcfg, k, v)
     start_step, history, ckpt = 0, [], None
@@ -441,6 +442,10 @@ if __name__ == "__main__":
             sys.exit(f"error: --init {args.init} is a {init_model} model, this run is --model {args.model}: "
                      f"pass --model {init_model}")
         mcfg = ModelConfig(**init_mcfg)
+        for k, v in arch:  # the architecture comes with the weights: a flag asking for another one is an error
+            if v is not None and getattr(mcfg, k) != v:
+                sys.exit(f"error: --init {args.init} has {k}={getattr(mcfg, k)!r} but --{k.replace('_', '-')} "
+                         f"asks for {v!r}: the architecture comes with the --init weights; drop the flag")
         if (mcfg.img_h, mcfg.img_w) != (H_img, W_img):
             sys.exit(f"error: --init {args.init} was trained on {mcfg.img_h}x{mcfg.img_w} images, {args.data} has "
                      f"{H_img}x{W_img}: fine-tune on data rendered at the same size (data.py --height/--width)")

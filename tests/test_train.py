@@ -189,6 +189,10 @@ def test_init_on_other_data_keeps_the_init_action_statistics(tiny_ckpt, tmp_path
     r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--init", a_ckpt, "--data", small,
                         "--out", out, "--name", "c"], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode != 0 and "32x64" in r.stderr and "same size" in r.stderr
+    # the architecture comes with the --init weights: a flag asking for another width is refused
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--init", a_ckpt, "--data", other,
+                        "--out", out, "--name", "d", "--pred-dim", "48", "--max-steps", "1"], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode != 0 and "pred_dim" in r.stderr and "drop the flag" in r.stderr
 
 
 def test_bad_flags(tiny_data, tmp_path):
