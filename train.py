@@ -409,6 +409,16 @@ if __name__ == "__main__":
     for k, v in arch:
         if v is not None:
             setattr(mcfg, k, v)
+
+    def saved_mcfg(saved, source):
+        """A checkpoint's ModelConfig (--resume, --init): the architecture comes with its weights,
+        so an architecture flag asking for another one is an error, not silently dropped."""
+        m = ModelConfig(**saved)
+        for k, v in arch:
+            if v is not None and getattr(m, k) != v:
+                sys.exit(f"error: {source} has {k}={getattr(m, k)!r} but --{k.replace('_', '-')} asks for {v!r}: "
+                         f"the architecture comes with the checkpoint's weights; drop the flag")
+        return m
     start_step, history, ckpt = 0, [], None
     if args.resume:
         if not os.path.exists(ckpt_path):
@@ -421,7 +431,7 @@ if __name__ == "__main__":
                          f"{ckpt['config'].get(k)!r}: use the same flags, or a new --name")
         if ckpt["data_hash"] != data_hash:
             sys.exit(f"error: checkpoint was trained on data {ckpt['data_hash']}, {args.data} is {data_hash}")
-        mcfg = ModelConfig(**ckpt["model_config"])
+        mcfg = saved_mcfg(ckpt["model_config"], f"--resume {ckpt_path}")
     init = None
     if args.init and ckpt is None:
         # Fine-tuning: every weight (encoder, projector, predictor, action statistics) from another
@@ -441,11 +451,7 @@ if __name__ == "__main__":
         if init_model != args.model:
             sys.exit(f"error: --init {args.init} is a {init_model} model, this run is --model {args.model}: "
                      f"pass --model {init_model}")
-        mcfg = ModelConfig(**init_mcfg)
-        for k, v in arch:  # the architecture comes with the weights: a flag asking for another one is an error
-            if v is not None and getattr(mcfg, k) != v:
-                sys.exit(f"error: --init {args.init} has {k}={getattr(mcfg, k)!r} but --{k.replace('_', '-')} "
-                         f"asks for {v!r}: the architecture comes with the --init weights; drop the flag")
+        mcfg = saved_mcfg(init_mcfg, f"--init {args.init}")
         if (mcfg.img_h, mcfg.img_w) != (H_img, W_img):
             sys.exit(f"error: --init {args.init} was trained on {mcfg.img_h}x{mcfg.img_w} images, {args.data} has "
                      f"{H_img}x{W_img}: fine-tune on data rendered at the same size (data.py --height/--width)")

@@ -193,6 +193,10 @@ def test_init_on_other_data_keeps_the_init_action_statistics(tiny_ckpt, tmp_path
     r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--init", a_ckpt, "--data", other,
                         "--out", out, "--name", "d", "--pred-dim", "48", "--max-steps", "1"], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode != 0 and "pred_dim" in r.stderr and "drop the flag" in r.stderr
+    r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--resume", "--init", a_ckpt, "--data", other,
+                        "--out", out, "--name", "b", "--max-steps", "2", "--batch-size", "8", "--pred-dim", "48"],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode != 0 and "--resume" in r.stderr and "pred_dim" in r.stderr and "drop the flag" in r.stderr
 
 
 def test_bad_flags(tiny_data, tmp_path):
