@@ -76,7 +76,9 @@ def run_train(data, out, *extra, nproc=1):
     cmd = ([sys.executable, "-m", "torch.distributed.run", f"--nproc_per_node={nproc}", "--master_addr=127.0.0.1",
             f"--master_port={free_port()}"] if nproc > 1 else [sys.executable]) + [
         os.path.join(ROOT, "train.py"), "--data", data, "--out", out, "--batch-size", "8",
-        "--log-interval", "5", "--eval-interval", "5", "--warmup-steps", "2", *extra]
+        "--log-interval", "5", "--eval-interval", "1000", "--warmup-steps", "2", *extra]
+    # --eval-interval 1000: validate (and checkpoint) only at the phase ends and at
+    # --stop-at-step; each validation costs ~1.5 s on one thread, and no test reads the others.
     env = dict(os.environ, OMP_NUM_THREADS="1")
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
