@@ -7,6 +7,8 @@ train.py -- train an action-conditioned JEPA world model on the toy driving logs
   python train.py --rollout --warm-steps 0   # the rollout loss from the first step
   python train.py --model jepa-wm    # the paper's baselines: jepa-wm, dino-wm, lewm
   python train.py --no-sigreg        # the ablation the paper does not show (lambda = 0)
+  python train.py --rollout --rank-weight 0.3   # + a ranking term over wrong futures (not in the
+                                     # paper; README Findings)
   torchrun --nproc_per_node=2 train.py --rollout   # data-parallel, as in nanoGPT
 
 The script reads top to bottom: arguments, distributed setup, data (built if missing), the
@@ -74,8 +76,74 @@ def rollout_loss(model, z, a, target, return_parts=False):
     loss = (l_tf + sum(L_ar)) / F                                           # Eq. 12 (prediction part)
     terms = {"tf": l_tf.item(), **{f"ar{k}": L_ar[k - 2].item() for k in (2, F)}}
     if return_parts:
-        return loss, terms, {"L": L, "tf": l_tf, "ar": L_ar}
+        return loss, terms, {"L": L, "tf": l_tf, "ar": L_ar, "z_ar": z_ar}
     return loss, terms
+
+
+def future_poses(a):
+    """(B, F, 3) relative actions -> (B, F, 3) poses P_{t+1..t+F} in the frame of P_t: data.compose
+    in torch (the ranking term below compares candidates by where they take the car)."""
+    x = y = th = torch.zeros_like(a[:, 0, 0])
+    out = []
+    for j in range(a.shape[1]):
+        c, s = torch.cos(th), torch.sin(th)
+        x, y, th = x + c * a[:, j, 0] - s * a[:, j, 1], y + s * a[:, j, 0] + c * a[:, j, 1], th + a[:, j, 2]
+        out.append(torch.stack([x, y, th], -1))
+    return torch.stack(out, 1)
+
+
+def rank_negatives(fut, n_batch, n_hard=0, gen=None):
+    """The wrong futures the ranking term below compares against, (B, n_batch + n_hard, F, 3):
+      - n_batch in-batch negatives: sample b takes the future actions of samples b+1..b+n_batch
+        (mod B), realistic trajectories like the vocabulary's but mostly easy to tell apart;
+      - n_hard perturbations of b's own future: every step's translation times s ~ U(0.6, 1.4)
+        (the whole path scaled by s, headings kept: distance, what the learned costs miss most,
+        README Findings) and every step's heading change plus d ~ U(-0.06, 0.06) rad (a yaw
+        rate +-0.12 rad/s off the real one).
+    fut: (B, F, 3) the real future actions a_t..a_{t+F-1}."""
+    B, out = fut.shape[0], []
+    if not 0 <= n_batch < B:
+        raise ValueError(f"the ranking term needs fewer in-batch negatives than the batch size, got {n_batch} for {B}")
+    if n_batch:
+        nb = (torch.arange(B, device=fut.device)[:, None] + torch.arange(1, n_batch + 1, device=fut.device)) % B
+        out.append(fut[nb])                                                # (B, n_batch, F, 3)
+    if n_hard:
+        s = 0.6 + 0.8 * torch.rand(B, n_hard, 1, 1, generator=gen, device=fut.device, dtype=fut.dtype)
+        d = 0.12 * torch.rand(B, n_hard, 1, 1, generator=gen, device=fut.device, dtype=fut.dtype) - 0.06
+        out.append(torch.cat([fut[:, None, :, :2] * s, fut[:, None, :, 2:] + d], -1))   # (B, n_hard, F, 3)
+    return torch.cat(out, 1)
+
+
+def ranking_loss(model, z, a, target, z_ar, neg, temp, min_sep=1.0):
+    """Not in the paper (--rank-weight; README Findings): a listwise ranking term over candidate
+    futures, the order the planner needs (Eq. 15 picks the argmin of Eq. 14's cost). For sample b
+    the candidates are its own future actions (j = 0) and M wrong ones neg[b] (rank_negatives),
+    all rolled out from b's context. At every horizon k = 1..F,
+        c_{b,j,k} = mean over (h, w, d) of (zhat^j_{t+k} - sg(z_{t+k}))^2
+        L_rank    = mean_{b,k} -log softmax_j(-c_{b,j,k} / tau_k)[j = 0],
+        tau_k     = temp * mean_b sg(c_{b,0,k})   (relative: scale-free as the errors shrink),
+    so each step's prediction must be closest to the real future under the real action (true of
+    a perfect world model, whose cost under the real action is 0). A negative whose pose at t+k
+    is within min_sep m and 0.1 rad of the real one is left out at that k: it is not a wrong
+    future. z_ar (B, F, ...): the real actions' rollout, reused from rollout_loss; the negatives'
+    rollouts use the same truncated backprop (Eq. 21). neg: (B, M, F, 3).
+    Returns (loss, the share of (negative, k) pairs kept)."""
+    B, M = neg.shape[:2]
+    fut = a[:, K:K + F]                                                    # (B, F, 3) a_t..a_{t+F-1}
+    z_neg = model.rollout(z[:, :K + 1].repeat_interleave(M, 0), a[:, :K].repeat_interleave(M, 0),
+                          neg.flatten(0, 1), tbptt=True)                   # (B*M, F, h, w, d)
+    z_all = torch.cat([z_ar[:, None], z_neg.unflatten(0, (B, M))], 1)      # (B, 1+M, F, h, w, d)
+    cost = (z_all - target[:, None, K + 1:K + 1 + F]).pow(2).flatten(3).mean(-1)   # (B, 1+M, F)
+    with torch.no_grad():
+        p_true, p_neg = future_poses(fut), future_poses(neg.flatten(0, 1)).unflatten(0, (B, M))
+        d = p_neg - p_true[:, None]                                        # (B, M, F, 3)
+        dth = torch.remainder(d[..., 2] + math.pi, 2 * math.pi) - math.pi
+        near = (d[..., :2].norm(dim=-1) < min_sep) & (dth.abs() < 0.1)     # (B, M, F)
+        keep = torch.cat([torch.ones_like(near[:, :1]), ~near], 1)         # (B, 1+M, F); j = 0 always kept
+        tau = temp * cost[:, 0].mean(0).clamp_min(1e-8)                    # (F,)
+    logits = (-cost / tau).masked_fill(~keep, float("-inf"))               # (B, 1+M, F)
+    loss = -torch.log_softmax(logits, dim=1)[:, 0].mean()
+    return loss, keep[:, 1:].float().mean().item()
 
 
 def latents(model, x):
@@ -99,11 +167,20 @@ def compute_loss(model, batch, cfg, sigreg, step_gen):
     # prevents the collapse).
     target = z.detach() if variant == "ad-e2e-jepa" and not cfg.get("target_grad") else z
     if cfg["rollout"]:
-        pred, terms = rollout_loss(model, z, batch["a"], target)
+        pred, terms, parts = rollout_loss(model, z, batch["a"], target, return_parts=True)
     else:
         pred, _ = single_step_loss(model, z, batch["a"], target)
         terms = {}
     loss, terms["pred"] = pred, pred.item()
+    if cfg["rollout"] and cfg.get("rank_weight", 0) > 0 and raw.training:
+        # Training only: the validation loss stays Eq. 12's, comparable with runs without the term.
+        # The hard negatives' draws come from their own generator, seeded per step like SIGReg's.
+        g = torch.Generator(device=step_gen.device).manual_seed(step_gen.initial_seed() + 1)
+        n_hard = cfg.get("rank_hard", 0)
+        neg = rank_negatives(batch["a"][:, K:K + F], cfg["rank_negatives"] - n_hard, n_hard, g)
+        rank, kept = ranking_loss(raw, z, batch["a"], target, parts["z_ar"], neg, cfg["rank_temp"])
+        loss = loss + cfg["rank_weight"] * rank
+        terms["rank"], terms["rank_kept"] = rank.item(), kept
     if variant in ("ad-e2e-jepa", "lewm") and cfg["sigreg_weight"] > 0:
         # Eq. 10 over every frame of the window (t-K..t+1, or t-K..t+F with --rollout).
         reg = sigreg(sigreg_groups(z), generator=step_gen)
@@ -293,6 +370,15 @@ def parse_args(argv=None):
     ap.add_argument("--pred-depth", type=int, default=None, help="predictor depth (default from model.py)")
     ap.add_argument("--pred-dim", type=int, default=None, help="predictor width (default from model.py)")
     ap.add_argument("--adaln-init", default=None, help="zero | small (modulation layer init)")
+    ap.add_argument("--rank-weight", type=float, default=0.0,
+                    help="weight of a ranking term over in-batch candidate futures in the rollout phase "
+                         "(not in the paper; README Findings); 0 = off")
+    ap.add_argument("--rank-negatives", type=int, default=3, help="negatives per sample for --rank-weight")
+    ap.add_argument("--rank-hard", type=int, default=0,
+                    help="how many of the --rank-negatives are perturbations of the real future (distance, yaw "
+                         "rate) instead of other samples' futures")
+    ap.add_argument("--rank-temp", type=float, default=0.1,
+                    help="--rank-weight's temperature, relative to the mean true-action error")
     ap.add_argument("--pred-residual", action="store_true",
                     help="predictor outputs z_j + delta (not in the paper; README 'Findings')")
     args = ap.parse_args(argv)
@@ -328,8 +414,19 @@ if __name__ == "__main__":
     if args.target_grad and args.model != "ad-e2e-jepa":
         sys.exit(f"error: --target-grad conflicts with --model {args.model}: only ad-e2e-jepa has a stop-gradient "
                  f"on its targets (lewm has none, jepa-wm / dino-wm targets are frozen features)")
+    if args.rank_weight < 0 or (args.rank_weight > 0 and not args.rollout):
+        sys.exit(f"error: --rank-weight {args.rank_weight}: the ranking term is a rollout-phase loss >= 0; "
+                 f"add --rollout (or drop the flag)")
+    if args.rank_weight > 0 and (args.rank_negatives < 1 or args.rank_temp <= 0 or
+                                 not 0 <= args.rank_hard <= args.rank_negatives):
+        sys.exit(f"error: --rank-negatives {args.rank_negatives} must be >= 1, --rank-hard {args.rank_hard} between 0 "
+                 f"and it, and --rank-temp {args.rank_temp} > 0")
     if args.batch_size is None:                 # a rollout sample costs ~8x a single-step one
         args.batch_size = 32 if args.rollout else 64
+    if args.rank_weight > 0 and args.rank_negatives - args.rank_hard >= args.batch_size // world:
+        sys.exit(f"error: {args.rank_negatives - args.rank_hard} in-batch negatives (--rank-negatives minus "
+                 f"--rank-hard) need a larger batch: they are other samples of each process's batch of "
+                 f"{args.batch_size // world}; lower them or raise --batch-size")
     if args.batch_size % world:
         sys.exit(f"error: --batch-size {args.batch_size} is not divisible by the {world} processes")
     # The rollout recipe on a CPU budget: WARM_STEPS single-step steps (exactly `python train.py`
@@ -350,7 +447,9 @@ if __name__ == "__main__":
                lr=args.lr or (3e-4 if warm else 1e-3 * math.sqrt(args.batch_size / 64)), warmup_steps=args.warmup_steps,
                weight_decay=args.weight_decay, grad_clip=args.grad_clip, seed=args.seed,
                sigreg_directions=args.sigreg_directions, counterfactual=args.counterfactual,
-               target_grad=args.target_grad, encoder=args.encoder, init=args.init, warm_steps=warm)
+               target_grad=args.target_grad, encoder=args.encoder, init=args.init, warm_steps=warm,
+               rank_weight=args.rank_weight, rank_negatives=args.rank_negatives, rank_temp=args.rank_temp,
+               rank_hard=args.rank_hard)
     # The warm-start phase's settings: the single-step default's (no-op when warm_steps = 0).
     cfg_warm = dict(cfg, rollout=False, batch_size=64, max_steps=warm, lr=1e-3, warmup_steps=100)
     if warm and 64 % world:

@@ -27,3 +27,32 @@ def tiny_ckpt(tiny_data, tmp_path_factory):
                        capture_output=True, text=True, cwd=root, env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert r.returncode == 0, r.stderr[-3000:]
     return os.path.join(out, "wm", "ckpt.pt")
+
+
+@pytest.fixture
+def script_error():
+    """refused(script, *argv): run `python script *argv` inside this process and return the
+    error it exits with (a string: the one line `sys.exit(msg)` prints to stderr). The bad-input
+    tests use it instead of a subprocess, which would pay ~2 s of interpreter and torch start per
+    case. A script that does not exit, or exits with 0, or dies of an uncaught exception (a
+    traceback instead of a message) fails the test. The global state a script sets (argv, torch's
+    RNG and thread count) is restored."""
+    import runpy
+
+    import torch
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+    def refused(script, *argv):
+        saved = sys.argv, torch.get_rng_state(), torch.get_num_threads(), os.getcwd()
+        sys.argv = [script, *map(str, argv)]
+        try:
+            os.chdir(root)
+            runpy.run_path(os.path.join(root, script), run_name="__main__")
+        except SystemExit as e:
+            assert e.code not in (None, 0), f"{script} {argv} exited with {e.code!r}, expected an error"
+            return str(e.code)
+        finally:
+            sys.argv = saved[0]
+            torch.set_rng_state(saved[1]); torch.set_num_threads(saved[2]); os.chdir(saved[3])
+        raise AssertionError(f"{script} {argv} ran to the end instead of refusing its input")
+    return refused

@@ -187,16 +187,15 @@ def test_bad_input(tmp_path, tiny_data):
     assert not any(p.name.startswith("big") for p in tmp_path.iterdir() if p.name == "big")  # nothing left looking complete
 
 
-def test_tiny_cli_builds_and_loads(tmp_path):
+def test_tiny_cli_builds_and_loads(tmp_path, script_error):
     out = str(tmp_path / "cli")
     r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "--tiny", "--out", out, "--workers", "2"],
                        capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     ds = D.Dataset(out, "test")
     assert len(ds) > 0 and ds.frames.shape[1:] == (64, 128, 3)
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "--out", str(tmp_path / "no" / "such")],
-                       capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode != 0 and "does not exist" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    err = script_error("data.py", "--out", tmp_path / "no" / "such")
+    assert "does not exist" in err and len(err.strip().splitlines()) == 1
     # --train-maps adds training maps and leaves the val/test maps as they were (runs compare).
     more = str(tmp_path / "cli3")
     r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "--tiny", "--out", more, "--train-maps", "3"],
@@ -205,9 +204,7 @@ def test_tiny_cli_builds_and_loads(tmp_path):
     a, b = D.Dataset(out, "train", load_frames=False), D.Dataset(more, "train", load_frames=False)
     assert len(b.logs) == 3 * len(a.logs) // 2
     assert np.array_equal(D.Dataset(more, "test").frames, ds.frames)
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "--tiny", "--out", more, "--train-maps", "0"],
-                       capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode != 0 and "--train-maps 0" in r.stderr
+    assert "--train-maps 0" in script_error("data.py", "--tiny", "--out", more, "--train-maps", "0")
     # --train-logs-per-map trades logs for maps at a fixed size; its bad value is named.
     fewer = str(tmp_path / "cli4")
     r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "--tiny", "--out", fewer, "--train-maps", "4",
@@ -215,6 +212,4 @@ def test_tiny_cli_builds_and_loads(tmp_path):
     assert r.returncode == 0, r.stderr
     c = D.Dataset(fewer, "train", load_frames=False)
     assert len(c.logs) == len(a.logs) and len({name.rsplit("_", 1)[0] for name in c.meta["logs"]["train"]}) == 4
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "--tiny", "--out", fewer,
-                        "--train-logs-per-map", "0"], capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode != 0 and "--train-logs-per-map 0" in r.stderr
+    assert "--train-logs-per-map 0" in script_error("data.py", "--tiny", "--out", fewer, "--train-logs-per-map", "0")

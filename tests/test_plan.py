@@ -86,7 +86,7 @@ def test_candidate_actions_round_trip():
     assert np.allclose(D.poses_from_actions(P.candidate_actions(V)), V)
 
 
-def test_plan_script_end_to_end(tiny_data, tiny_ckpt, tmp_path):
+def test_plan_script_end_to_end(tiny_data, tiny_ckpt, tmp_path, script_error):
     js = str(tmp_path / "r.json")
     r = subprocess.run([sys.executable, os.path.join(ROOT, "plan.py"), "--ckpt", tiny_ckpt, "--data", tiny_data,
                         "--vocab", "16", "--perfect-scenes", "2", "--viz", "1", "--json", js],
@@ -105,10 +105,8 @@ def test_plan_script_end_to_end(tiny_data, tiny_ckpt, tmp_path):
     assert r.returncode == 0 and "mean |argmin s - 1|: learned" in r.stdout, r.stderr[-2000:]
     for bad, msg in ((["--vocab", "100000"], "larger than the vocabulary"), (["--vocab", "0"], "positive integer"),
                      (["--ckpt", str(tmp_path / "none.pt")], "does not exist")):
-        args = ["--ckpt", tiny_ckpt, "--data", tiny_data] + bad
-        r = subprocess.run([sys.executable, os.path.join(ROOT, "plan.py")] + args, capture_output=True, text=True,
-                           cwd=ROOT)
-        assert r.returncode != 0 and msg in r.stderr, (bad, r.stderr[-500:])
+        err = script_error("plan.py", "--ckpt", tiny_ckpt, "--data", tiny_data, *bad)
+        assert msg in err, (bad, err)
 
 
 def test_rank_corr_and_distance_sweep(tiny_data):

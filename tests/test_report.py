@@ -1,14 +1,11 @@
 """report.py: the results file is the runs' numbers, aggregated over seeds, with nothing made up."""
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 
 import report as R
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PLAN_KEYS = ("epdms", "epdms_dagger", "time_s", "fde", "dx", "dy", "dtheta_deg", "hit1", "hit5") + R.SUB
 
 
@@ -44,6 +41,5 @@ def test_main_rows_are_mean_and_std_over_seeds_and_sweep_is_ordered_by_n(tmp_pat
     assert any(p.endswith("bench.json") for p in res["missing"]) and "## Missing" in md
 
 
-def test_cli_refuses_a_folder_that_does_not_exist(tmp_path):
-    r = subprocess.run([sys.executable, "report.py", str(tmp_path / "nope")], cwd=ROOT, capture_output=True, text=True)
-    assert r.returncode != 0 and "run `bash reproduce.sh` first" in r.stderr
+def test_cli_refuses_a_folder_that_does_not_exist(tmp_path, script_error):
+    assert "run `bash reproduce.sh` first" in script_error("report.py", tmp_path / "nope")

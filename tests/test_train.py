@@ -65,6 +65,90 @@ def test_truncated_backprop():
     assert g[:, :K + 1].abs().max().item() > 0       # the teacher-forced term does reach them
 
 
+def test_future_poses_match_data_compose():
+    a = torch.randn(5, F, 3, dtype=torch.float64)
+    want = D.poses_from_actions(a.numpy())                               # numpy, Eq. 3 composed
+    got = TR.future_poses(a).numpy()
+    assert np.allclose(got[..., :2], want[..., :2]) and np.allclose(D.wrap_angle(got[..., 2] - want[..., 2]), 0)
+
+
+def test_ranking_loss_batched_equals_a_loop_by_hand():
+    """The batched ranking term against one rollout per (sample, candidate) and the softmax,
+    the near-duplicate mask (numpy poses) and the temperature computed one by one."""
+    torch.manual_seed(0)
+    cfg = ModelConfig(enc_dim=32, enc_depth=1, enc_heads=2, pred_dim=32, pred_depth=1, pred_heads=2,
+                      adaln_init="small")
+    m = WorldModel(cfg).double()
+    h, w = cfg.latent_grid
+    B, M, temp = 5, 3, 0.2
+    z = torch.randn(B, K + 1 + F, h, w, cfg.latent_dim, dtype=torch.float64)
+    a = torch.randn(B, K + F, 3, dtype=torch.float64)
+    a[..., 0] = a[..., 0].abs() * 3                                    # metres forward per step
+    a[..., 2] *= 0.1
+    a[1, K:] = a[2, K:] + 1e-3                                         # sample 2 is a near-duplicate of 1's future
+    _, _, parts = TR.rollout_loss(m, z, a, z, return_parts=True)
+    neg = TR.rank_negatives(a[:, K:], M - 1, 1, torch.Generator().manual_seed(0))   # 2 in-batch, 1 hard
+    loss, kept = TR.ranking_loss(m, z, a, z, parts["z_ar"], neg, temp)
+    cost = np.zeros((B, 1 + M, F)); keep = np.ones((B, 1 + M, F), bool)
+    for b in range(B):
+        for j in range(1 + M):
+            fut = a[b, K:] if j == 0 else neg[b, j - 1]                           # (F, 3)
+            if 0 < j < M:
+                assert torch.equal(fut, a[(b + j) % B, K:])                       # the in-batch ones
+            zh = m.rollout(z[b:b + 1, :K + 1], a[b:b + 1, :K], fut[None])[0]      # (F, h, w, d)
+            cost[b, j] = (zh - z[b, K + 1:]).pow(2).flatten(1).mean(1).detach().numpy()
+            if j:
+                d = D.poses_from_actions(fut.numpy()) - D.poses_from_actions(a[b, K:].numpy())
+                keep[b, j] = ~((np.hypot(d[:, 0], d[:, 1]) < 1.0) & (np.abs(D.wrap_angle(d[:, 2])) < 0.1))
+    assert not keep[1, 1].all() and keep[1, 1, 0] == False             # the duplicate is left out
+    tau = temp * cost[:, 0].mean(0)                                    # (F,)
+    want = []
+    for b in range(B):
+        for k in range(F):
+            lg = -cost[b, keep[b, :, k], k] / tau[k]                   # j = 0 comes first
+            want.append(-(lg[0] - np.log(np.exp(lg).sum())))
+    assert abs(loss.item() - np.mean(want)) < 1e-9
+    assert abs(kept - keep[:, 1:].mean()) < 1e-6                       # a float32 mean
+
+
+def test_hard_negatives_scale_the_path_and_turn_the_heading():
+    """A hard negative is the real path scaled by s (every position times s, headings kept) with
+    a constant extra heading change d per step: at d = 0 a similarity transform, so positions
+    scale exactly; the heading at step k is off by k * d."""
+    fut = torch.randn(6, F, 3, dtype=torch.float64)
+    neg = TR.rank_negatives(fut, 0, 4, torch.Generator().manual_seed(1))                # (6, 4, F, 3)
+    s = neg[..., 0] / fut[:, None, :, 0]                                                # one s per path
+    assert torch.allclose(s, s[..., :1].expand_as(s)) and s.min() >= 0.6 and s.max() <= 1.4
+    assert torch.allclose(neg[..., 1], fut[:, None, :, 1] * s)
+    d = neg[..., 2] - fut[:, None, :, 2]
+    assert torch.allclose(d, d[..., :1].expand_as(d)) and d.abs().max() <= 0.06
+    flat = torch.cat([neg[..., :2], fut[:, None, :, 2:].expand(-1, 4, -1, -1)], -1)   # d removed
+    want = TR.future_poses(fut)[:, None, :, :2] * s[..., :1, None]
+    assert torch.allclose(TR.future_poses(flat.flatten(0, 1)).unflatten(0, (6, 4))[..., :2], want)
+    got = TR.future_poses(neg.flatten(0, 1)).unflatten(0, (6, 4))[..., 2] - TR.future_poses(fut)[:, None, :, 2]
+    assert torch.allclose(got, d.cumsum(-1))
+
+
+def test_ranking_loss_closed_forms():
+    """A predictor that ignores the action gives every candidate the same cost: the loss is
+    log(1 + negatives kept); when every negative is the same trajectory, all are left out: 0."""
+    T = K + 1 + F
+    z = torch.randn(4, T, 1, 1, 1, dtype=torch.float64)
+    a = torch.zeros(4, T - 1, 3, dtype=torch.float64)
+    blind = FakeModel()                                                 # a[..., 0] = 0: no action effect
+    loss, kept = TR.ranking_loss(blind, z, a, z, blind.rollout(z[:, :K + 1], a[:, :K], a[:, K:]),
+                                 TR.rank_negatives(a[:, K:], 2), 0.1)
+    assert loss.item() == 0.0 and kept == 0.0
+    a[..., 1] = torch.arange(4, dtype=torch.float64).view(4, 1) * 2.0   # 2 m apart laterally, per step
+    class Blind(FakeModel):
+        def predict(self, z, a):
+            return z + 1
+    blind = Blind()
+    loss, kept = TR.ranking_loss(blind, z, a, z, blind.rollout(z[:, :K + 1], a[:, :K], a[:, K:]),
+                                 TR.rank_negatives(a[:, K:], 2), 0.1)
+    assert kept == 1.0 and abs(loss.item() - np.log(3)) < 1e-12
+
+
 def free_port():
     import socket
     with socket.socket() as s:
@@ -111,26 +195,16 @@ def test_short_run_lowers_loss(tiny_data, tmp_path):
     assert os.path.exists(os.path.join(out, "r", "curves.png"))
 
 
-def test_resume_equals_uninterrupted(tiny_data, tmp_path):
-    out = str(tmp_path)
-    args = ["--max-steps", "12", "--rollout", "--warm-steps", "0", "--lr", "2e-3"]
-    run_train(tiny_data, out, *args, "--name", "full")
-    run_train(tiny_data, out, *args, "--name", "cut", "--stop-at-step", "7")
-    run_train(tiny_data, out, *args, "--name", "cut", "--resume")
-    a, b = history(out, "full"), history(out, "cut")
-    assert [x["loss"] for x in a["history"]] == [x["loss"] for x in b["history"]]
-    for k, v in a["model"].items():
-        assert torch.equal(v, b["model"][k]), k
-
-
 def test_warm_start_equals_init_chain_and_resumes(tiny_data, tmp_path):
     """--rollout's warm start (single-step phase, then a fresh optimizer and schedule) equals
-    a single-step run followed by a separate --rollout --init run, and a run cut exactly at the
-    phase boundary resumes to the same weights."""
+    a single-step run followed by a separate --rollout --init run; and a run interrupted twice,
+    exactly at the phase boundary and then inside the rollout phase, resumes to the same losses
+    and weights as the uninterrupted one (an interrupted run loses nothing but the time)."""
     out = str(tmp_path)
     both = ["--rollout", "--warm-steps", "3", "--max-steps", "4"]
     run_train(tiny_data, out, *both, "--name", "both")
     run_train(tiny_data, out, *both, "--name", "cut", "--stop-at-step", "3")
+    run_train(tiny_data, out, *both, "--name", "cut", "--resume", "--stop-at-step", "5")
     run_train(tiny_data, out, *both, "--name", "cut", "--resume")
     run_train(tiny_data, out, "--max-steps", "3", "--batch-size", "64", "--lr", "1e-3", "--warmup-steps", "100",
               "--name", "single")
@@ -139,6 +213,7 @@ def test_warm_start_equals_init_chain_and_resumes(tiny_data, tmp_path):
     a, b, c = history(out, "both"), history(out, "cut"), history(out, "chained")
     assert [x["phase"] for x in a["history"]] == ["warm"] * 3 + ["main"] * 4 and a["step"] == 7
     assert [x["loss"] for x in a["history"][3:]] == [x["loss"] for x in c["history"]]
+    assert [x["loss"] for x in a["history"]] == [x["loss"] for x in b["history"]]
     for k, v in a["model"].items():
         assert torch.equal(v, b["model"][k]) and torch.equal(v, c["model"][k]), k
 
@@ -153,27 +228,26 @@ def test_two_processes_match_one(tiny_data, tmp_path):
         assert torch.allclose(v, b[k], atol=2e-5, rtol=1e-4), k
 
 
-def test_init_starts_from_another_runs_weights(tiny_data, tmp_path):
-    # A run with --init and a vanishing LR ends where the other run ended; the same run
-    # without --init starts from fresh weights (different); a mismatched model is refused.
-    out = str(tmp_path)
-    run_train(tiny_data, out, "--max-steps", "4", "--name", "a", "--lr", "3e-3")
-    a_ckpt = os.path.join(out, "a", "ckpt.pt")
+def test_init_starts_from_another_runs_weights(tiny_data, tiny_ckpt, tmp_path, script_error):
+    # A run with --init and a vanishing LR ends where the other run (the session's tiny
+    # checkpoint) ended; the same run without --init starts from fresh weights (different);
+    # a mismatched model is refused.
+    out, a_ckpt = str(tmp_path), tiny_ckpt
     run_train(tiny_data, out, "--max-steps", "2", "--rollout", "--name", "b", "--lr", "1e-12", "--init", a_ckpt)
     run_train(tiny_data, out, "--max-steps", "2", "--rollout", "--warm-steps", "0", "--name", "c", "--lr", "1e-12")
-    a, b, c = (history(out, n)["model"] for n in "abc")
+    a, b, c = torch.load(a_ckpt, weights_only=False)["model"], history(out, "b")["model"], history(out, "c")["model"]
     key = "predictor.out_proj.weight"
-    assert torch.allclose(a[key], b[key], atol=1e-8) and not torch.allclose(a[key], c[key], atol=1e-3)
+    # c is the seed-0 initialization the tiny checkpoint started from (2 steps at LR 1e-12 move
+    # nothing); the checkpoint's 4 steps (LR still warming up) moved it by ~1e-4, far above the
+    # 1e-8 within which b matches a: so b can only have its weights through --init
+    assert torch.allclose(a[key], b[key], atol=1e-8) and not torch.allclose(a[key], c[key], atol=1e-6)
     assert history(out, "b")["config"]["init"] == a_ckpt
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--model", "lewm", "--init", a_ckpt,
-                        "--data", tiny_data, "--out", out, "--name", "d"], capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode != 0 and "pass --model ad-e2e-jepa" in r.stderr
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--warm-steps", "5", "--data", tiny_data,
-                        "--out", out, "--name", "e"], capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode != 0 and "add --rollout" in r.stderr
+    assert "pass --model ad-e2e-jepa" in script_error("train.py", "--model", "lewm", "--init", a_ckpt,
+                                                      "--data", tiny_data, "--out", out, "--name", "d")
+    assert "add --rollout" in script_error("train.py", "--warm-steps", "5", "--data", tiny_data, "--out", out, "--name", "e")
 
 
-def test_init_on_other_data_keeps_the_init_action_statistics(tiny_ckpt, tmp_path):
+def test_init_on_other_data_keeps_the_init_action_statistics(tiny_ckpt, tmp_path, script_error):
     # Continuing on a larger dataset of the same world (README: 144 -> 288 maps): the weights
     # were trained on actions normalized by the init's statistics, so those travel with them,
     # even though the new data's own statistics differ; another image size is refused.
@@ -188,32 +262,26 @@ def test_init_on_other_data_keeps_the_init_action_statistics(tiny_ckpt, tmp_path
     a, b = torch.load(a_ckpt, weights_only=False)["model"], history(out, "b")["model"]
     own = torch.from_numpy(D.Dataset(other, "train", load_frames=False).actions.reshape(-1, 3)).float().mean(0)
     assert torch.equal(a["action_mean"], b["action_mean"]) and not torch.allclose(own, a["action_mean"], atol=1e-4)
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--init", a_ckpt, "--data", small,
-                        "--out", out, "--name", "c"], capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode != 0 and "32x64" in r.stderr and "same size" in r.stderr
+    err = script_error("train.py", "--init", a_ckpt, "--data", small, "--out", out, "--name", "c")
+    assert "32x64" in err and "same size" in err
     # the architecture comes with the --init weights: a flag asking for another width is refused
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--init", a_ckpt, "--data", other,
-                        "--out", out, "--name", "d", "--pred-dim", "48", "--max-steps", "1"], capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode != 0 and "pred_dim" in r.stderr and "drop the flag" in r.stderr
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--resume", "--init", a_ckpt, "--data", other,
-                        "--out", out, "--name", "b", "--max-steps", "2", "--batch-size", "8", "--pred-dim", "48"],
-                       capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode != 0 and "--resume" in r.stderr and "pred_dim" in r.stderr and "drop the flag" in r.stderr
+    err = script_error("train.py", "--init", a_ckpt, "--data", other, "--out", out, "--name", "d", "--pred-dim", "48",
+                       "--max-steps", "1")
+    assert "pred_dim" in err and "drop the flag" in err
+    err = script_error("train.py", "--resume", "--init", a_ckpt, "--data", other, "--out", out, "--name", "b",
+                       "--max-steps", "2", "--batch-size", "8", "--pred-dim", "48")
+    assert "--resume" in err and "pred_dim" in err and "drop the flag" in err
 
 
-def test_bad_flags(tiny_data, tmp_path):
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--model", "nope", "--data", tiny_data],
-                       capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode != 0 and "unknown --model" in r.stderr
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--model", "jepa-wm", "--no-sigreg",
-                        "--data", tiny_data], capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode != 0 and "conflicts" in r.stderr
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--model", "lewm", "--target-grad",
-                        "--data", tiny_data], capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode != 0 and "--target-grad conflicts" in r.stderr
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--encoder", str(tmp_path / "none.pt"),
-                        "--data", tiny_data, "--out", str(tmp_path)], capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode != 0 and "cannot load an encoder" in r.stderr
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), "--resume", "--data", tiny_data,
-                        "--out", str(tmp_path)], capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode != 0 and "no checkpoint" in r.stderr
+def test_bad_flags(tiny_data, tmp_path, script_error):
+    assert "unknown --model" in script_error("train.py", "--model", "nope", "--data", tiny_data)
+    assert "conflicts" in script_error("train.py", "--model", "jepa-wm", "--no-sigreg", "--data", tiny_data)
+    assert "--target-grad conflicts" in script_error("train.py", "--model", "lewm", "--target-grad", "--data", tiny_data)
+    assert "cannot load an encoder" in script_error("train.py", "--encoder", tmp_path / "none.pt", "--data", tiny_data,
+                                                    "--out", tmp_path)
+    assert "no checkpoint" in script_error("train.py", "--resume", "--data", tiny_data, "--out", tmp_path)
+    assert "add --rollout" in script_error("train.py", "--rank-weight", "0.1", "--data", tiny_data)
+    assert "--rank-negatives 0" in script_error("train.py", "--rollout", "--rank-weight", "0.1", "--rank-negatives", "0",
+                                                "--data", tiny_data)
+    assert "need a larger batch" in script_error("train.py", "--rollout", "--rank-weight", "0.1", "--rank-negatives",
+                                                 "8", "--batch-size", "8", "--data", tiny_data)
