@@ -371,7 +371,7 @@ def parse_args(argv=None):
     ap.add_argument("--pred-dim", type=int, default=None, help="predictor width (default from model.py)")
     ap.add_argument("--adaln-init", default=None, help="zero | small (modulation layer init)")
     ap.add_argument("--rank-weight", type=float, default=0.0,
-                    help="weight of a ranking term over in-batch candidate futures in the rollout phase "
+                    help="weight of a ranking term over wrong futures in the rollout phase "
                          "(not in the paper; README Findings); 0 = off")
     ap.add_argument("--rank-negatives", type=int, default=3, help="negatives per sample for --rank-weight")
     ap.add_argument("--rank-hard", type=int, default=0,
@@ -528,6 +528,11 @@ if __name__ == "__main__":
             if ckpt["config"].get(k) != cfg[k]:
                 sys.exit(f"error: --resume with {k}={cfg[k]!r} but the checkpoint was made with {k}="
                          f"{ckpt['config'].get(k)!r}: use the same flags, or a new --name")
+        # the ranking term's settings (checkpoints made before it existed had it off)
+        for k, off in (("rank_weight", 0.0), ("rank_negatives", 3), ("rank_hard", 0), ("rank_temp", 0.1)):
+            if ckpt["config"].get(k, off) != cfg[k]:
+                sys.exit(f"error: --resume with {k}={cfg[k]!r} but the checkpoint was made with {k}="
+                         f"{ckpt['config'].get(k, off)!r}: use the same flags, or a new --name")
         if ckpt["data_hash"] != data_hash:
             sys.exit(f"error: checkpoint was trained on data {ckpt['data_hash']}, {args.data} is {data_hash}")
         mcfg = saved_mcfg(ckpt["model_config"], f"--resume {ckpt_path}")

@@ -195,7 +195,7 @@ def test_short_run_lowers_loss(tiny_data, tmp_path):
     assert os.path.exists(os.path.join(out, "r", "curves.png"))
 
 
-def test_warm_start_equals_init_chain_and_resumes(tiny_data, tmp_path):
+def test_warm_start_equals_init_chain_and_resumes(tiny_data, tmp_path, script_error):
     """--rollout's warm start (single-step phase, then a fresh optimizer and schedule) equals
     a single-step run followed by a separate --rollout --init run; and a run interrupted twice,
     exactly at the phase boundary and then inside the rollout phase, resumes to the same losses
@@ -206,6 +206,9 @@ def test_warm_start_equals_init_chain_and_resumes(tiny_data, tmp_path):
     run_train(tiny_data, out, *both, "--name", "cut", "--stop-at-step", "3")
     run_train(tiny_data, out, *both, "--name", "cut", "--resume", "--stop-at-step", "5")
     run_train(tiny_data, out, *both, "--name", "cut", "--resume")
+    # resuming with another objective is refused, naming the flag
+    assert "rank_weight" in script_error("train.py", "--data", tiny_data, "--out", out, "--batch-size", "8",
+                                         "--warmup-steps", "2", *both, "--name", "cut", "--resume", "--rank-weight", "0.3")
     run_train(tiny_data, out, "--max-steps", "3", "--batch-size", "64", "--lr", "1e-3", "--warmup-steps", "100",
               "--name", "single")
     run_train(tiny_data, out, "--rollout", "--max-steps", "4", "--lr", "3e-4", "--name", "chained",
