@@ -652,7 +652,7 @@ if __name__ == "__main__":
                      "data_hash": data_hash, "args": vars(args), "torch_rng": torch.get_rng_state()}, ckpt_path)
 
     model.train()
-    t_last, last_good = time.time(), start_step
+    t_last, last_good, stopped = time.time(), start_step, False
     total = warm + cfg["max_steps"]
     for step in range(start_step, total):
         # Phase: the single-step warm start (steps < warm), then the main phase, which starts
@@ -706,6 +706,7 @@ if __name__ == "__main__":
             last_good = step + 1
         if stop_now:
             print0(f"stopping at step {step + 1} as asked (--stop-at-step); continue with --resume")
+            stopped = True
             break
     if master:
         plot_curves(history, os.path.join(run_dir, "curves.png"))
@@ -713,10 +714,12 @@ if __name__ == "__main__":
         final["wall_s"] = round(time.time() - t_start, 1)
         # train.json is written last and atomically, so its presence means the run finished:
         # reproduce.sh skips a run that has one and resumes a run that has only a checkpoint.
-        tmp = os.path.join(run_dir, "train.json.tmp")
-        with open(tmp, "w") as fh:
-            json.dump({"final": final, "config": cfg, "model_config": asdict(mcfg)}, fh, indent=1)
-        os.replace(tmp, os.path.join(run_dir, "train.json"))
+        # A run stopped by --stop-at-step has not finished, so it writes none.
+        if not stopped:
+            tmp = os.path.join(run_dir, "train.json.tmp")
+            with open(tmp, "w") as fh:
+                json.dump({"final": final, "config": cfg, "model_config": asdict(mcfg)}, fh, indent=1)
+            os.replace(tmp, os.path.join(run_dir, "train.json"))
         print0(f"done in {time.time() - t_start:.0f}s: {ckpt_path}, curves {run_dir}/curves.png")
     if ddp:
         dist.destroy_process_group()

@@ -205,6 +205,8 @@ def test_warm_start_equals_init_chain_and_resumes(tiny_data, tmp_path, script_er
     run_train(tiny_data, out, *both, "--name", "both")
     run_train(tiny_data, out, *both, "--name", "cut", "--stop-at-step", "3")
     run_train(tiny_data, out, *both, "--name", "cut", "--resume", "--stop-at-step", "5")
+    # a stopped run has not finished: no train.json (reproduce.sh resumes it instead of skipping it)
+    assert not os.path.exists(os.path.join(out, "cut", "train.json"))
     run_train(tiny_data, out, *both, "--name", "cut", "--resume")
     # resuming with another objective is refused, naming the flag
     assert "rank_weight" in script_error("train.py", "--data", tiny_data, "--out", out, "--batch-size", "8",
