@@ -80,18 +80,6 @@ def rollout_loss(model, z, a, target, return_parts=False):
     return loss, terms
 
 
-def future_poses(a):
-    """(B, F, 3) relative actions -> (B, F, 3) poses P_{t+1..t+F} in the frame of P_t: data.compose
-    in torch (the ranking term below compares candidates by where they take the car)."""
-    x = y = th = torch.zeros_like(a[:, 0, 0])
-    out = []
-    for j in range(a.shape[1]):
-        c, s = torch.cos(th), torch.sin(th)
-        x, y, th = x + c * a[:, j, 0] - s * a[:, j, 1], y + s * a[:, j, 0] + c * a[:, j, 1], th + a[:, j, 2]
-        out.append(torch.stack([x, y, th], -1))
-    return torch.stack(out, 1)
-
-
 def rank_negatives(fut, n_batch, n_hard=0, gen=None):
     """The wrong futures the ranking term below compares against, (B, n_batch + n_hard, F, 3):
       - n_batch in-batch negatives: sample b takes the future actions of samples b+1..b+n_batch
@@ -135,10 +123,12 @@ def ranking_loss(model, z, a, target, z_ar, neg, temp, min_sep=1.0):
     z_all = torch.cat([z_ar[:, None], z_neg.unflatten(0, (B, M))], 1)      # (B, 1+M, F, h, w, d)
     cost = (z_all - target[:, None, K + 1:K + 1 + F]).pow(2).flatten(3).mean(-1)   # (B, 1+M, F)
     with torch.no_grad():
-        p_true, p_neg = future_poses(fut), future_poses(neg.flatten(0, 1)).unflatten(0, (B, M))
+        # where each candidate takes the car (data.poses_from_actions: Eq. 3 composed), (B, ., F, 3)
+        p_true = D.poses_from_actions(fut.detach().cpu().double().numpy())
+        p_neg = D.poses_from_actions(neg.detach().cpu().double().numpy())
         d = p_neg - p_true[:, None]                                        # (B, M, F, 3)
-        dth = torch.remainder(d[..., 2] + math.pi, 2 * math.pi) - math.pi
-        near = (d[..., :2].norm(dim=-1) < min_sep) & (dth.abs() < 0.1)     # (B, M, F)
+        near = (np.hypot(d[..., 0], d[..., 1]) < min_sep) & (np.abs(D.wrap_angle(d[..., 2])) < 0.1)
+        near = torch.from_numpy(near).to(cost.device)                      # (B, M, F)
         keep = torch.cat([torch.ones_like(near[:, :1]), ~near], 1)         # (B, 1+M, F); j = 0 always kept
         tau = temp * cost[:, 0].mean(0).clamp_min(1e-8)                    # (F,)
     logits = (-cost / tau).masked_fill(~keep, float("-inf"))               # (B, 1+M, F)

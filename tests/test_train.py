@@ -65,13 +65,6 @@ def test_truncated_backprop():
     assert g[:, :K + 1].abs().max().item() > 0       # the teacher-forced term does reach them
 
 
-def test_future_poses_match_data_compose():
-    a = torch.randn(5, F, 3, dtype=torch.float64)
-    want = D.poses_from_actions(a.numpy())                               # numpy, Eq. 3 composed
-    got = TR.future_poses(a).numpy()
-    assert np.allclose(got[..., :2], want[..., :2]) and np.allclose(D.wrap_angle(got[..., 2] - want[..., 2]), 0)
-
-
 def test_ranking_loss_batched_equals_a_loop_by_hand():
     """The batched ranking term against one rollout per (sample, candidate) and the softmax,
     the near-duplicate mask (numpy poses) and the temperature computed one by one."""
@@ -123,10 +116,10 @@ def test_hard_negatives_scale_the_path_and_turn_the_heading():
     d = neg[..., 2] - fut[:, None, :, 2]
     assert torch.allclose(d, d[..., :1].expand_as(d)) and d.abs().max() <= 0.06
     flat = torch.cat([neg[..., :2], fut[:, None, :, 2:].expand(-1, 4, -1, -1)], -1)   # d removed
-    want = TR.future_poses(fut)[:, None, :, :2] * s[..., :1, None]
-    assert torch.allclose(TR.future_poses(flat.flatten(0, 1)).unflatten(0, (6, 4))[..., :2], want)
-    got = TR.future_poses(neg.flatten(0, 1)).unflatten(0, (6, 4))[..., 2] - TR.future_poses(fut)[:, None, :, 2]
-    assert torch.allclose(got, d.cumsum(-1))
+    want = D.poses_from_actions(fut.numpy())[:, None, :, :2] * s[..., :1, None].numpy()
+    assert np.allclose(D.poses_from_actions(flat.numpy())[..., :2], want)
+    got = D.poses_from_actions(neg.numpy())[..., 2] - D.poses_from_actions(fut.numpy())[:, None, :, 2]
+    assert np.allclose(D.wrap_angle(got - d.cumsum(-1).numpy()), 0)
 
 
 def test_ranking_loss_closed_forms():
