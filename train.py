@@ -201,17 +201,20 @@ def lr_at(step, cfg):
 
 
 @torch.no_grad()
-def encode_frames(model, frames, device, cache_dir=None, chunk=256):
+def encode_frames(model, frames, device, cache_dir=None, chunk=256, mirror=False):
     """Frozen-encoder features of every frame: (n, Hp, Wp, D) float32 on CPU.
     The encoder never changes, so the features are computed once and cached on disk, keyed by
     a hash of the encoder's weights and of the frames (a different encoder or dataset never
-    reuses a stale cache)."""
+    reuses a stale cache). mirror=True: the features of the frames flipped left-right (--mirror;
+    a ViT is not flip-equivariant, so they are not the flipped features of the frames)."""
     path = None
     if cache_dir is not None:
         h = hashlib.sha256()
         for k, v in sorted(model.encoder.state_dict().items()):
             h.update(k.encode()); h.update(v.cpu().numpy().tobytes())
         h.update(np.ascontiguousarray(frames[::97]).tobytes()); h.update(str(frames.shape).encode())
+        if mirror:
+            h.update(b"mirror")
         path = os.path.join(cache_dir, f"enc_{h.hexdigest()[:16]}.pt")
         if os.path.exists(path):
             return torch.load(path)
@@ -220,6 +223,8 @@ def encode_frames(model, frames, device, cache_dir=None, chunk=256):
     out = None
     for i in range(0, len(frames), chunk):
         x = torch.from_numpy(frames[i:i + chunk]).to(device).permute(0, 3, 1, 2)   # (n, 3, H, W) uint8
+        if mirror:
+            x = x.flip(-1)                                                        # left <-> right
         f = model.encode(x[:, None]).squeeze(1).float().cpu()                     # (n, Hp, Wp, D)
         if out is None:
             out = torch.empty((len(frames), *f.shape[1:]))                        # (N, Hp, Wp, D)
@@ -230,9 +235,20 @@ def encode_frames(model, frames, device, cache_dir=None, chunk=256):
     return out
 
 
-def make_batch(ds, feats, idx, T, device, variant, off=None):
+# Mirroring a sample left-right (--mirror, not in the paper). The camera sits on the ego's
+# centre line and its principal point is the image centre, so the left-right flipped view is
+# exactly the view of the mirrored world (Y -> -Y in the ego frame; tested in test_data.py);
+# the mirrored ego motion is a = (dx, dy, dtheta) -> (dx, -dy, -dtheta). A mirrored window is
+# a window of a left-hand-traffic version of the same map, for the cost of one more feature
+# cache. Measured with the default recipe: no better planning than without it (README Findings:
+# a reflected map is not a new map).
+MIRROR = torch.tensor([1.0, -1.0, -1.0])
+
+
+def make_batch(ds, feats, idx, T, device, variant, off=None, flip=None, feats_flip=None):
     """Windows idx (B,) -> {'x': (B, T, ...) features or frames, 'a': (B, T-1, 3) actions}.
-    off (B,): the sample starts `off` frames into its window (frames win[idx, off:off+T])."""
+    off (B,): the sample starts `off` frames into its window (frames win[idx, off:off+T]).
+    flip (B,) bool: mirror those samples (features from feats_flip, the flipped frames' cache)."""
     rows = np.asarray(idx)[:, None]                                         # (B, 1)
     off = np.zeros(len(rows), int) if off is None else np.asarray(off)
     cols = off[:, None] + np.arange(T)                                      # (B, T) positions in the window
@@ -242,6 +258,13 @@ def make_batch(ds, feats, idx, T, device, variant, off=None):
     else:
         x = feats[torch.from_numpy(fr)]                                     # (B, T, Hp, Wp, D)
     a = torch.from_numpy(ds.actions[rows, cols[:, :-1]]).float()            # (B, T-1, 3)
+    if flip is not None and flip.any():
+        m = torch.from_numpy(np.asarray(flip, bool))                        # (B,)
+        if variant == "lewm":
+            x[m] = x[m].flip(-1)                                            # flip W of (b, T, 3, H, W)
+        else:
+            x[m] = feats_flip[torch.from_numpy(fr[flip])]                   # (b, T, Hp, Wp, D)
+        a[m] = a[m] * MIRROR
     return {"x": x.to(device), "a": a.to(device)}
 
 
@@ -369,6 +392,9 @@ def parse_args(argv=None):
                          "rate) instead of other samples' futures")
     ap.add_argument("--rank-temp", type=float, default=0.1,
                     help="--rank-weight's temperature, relative to the mean true-action error")
+    ap.add_argument("--mirror", type=float, default=0.0,
+                    help="fraction of training samples mirrored left-right, frames and actions (not in the "
+                         "paper; README Findings); needs a second feature cache as large as the first")
     ap.add_argument("--pred-residual", action="store_true",
                     help="predictor outputs z_j + delta (not in the paper; README 'Findings')")
     args = ap.parse_args(argv)
@@ -411,6 +437,8 @@ if __name__ == "__main__":
                                  not 0 <= args.rank_hard <= args.rank_negatives):
         sys.exit(f"error: --rank-negatives {args.rank_negatives} must be >= 1, --rank-hard {args.rank_hard} between 0 "
                  f"and it, and --rank-temp {args.rank_temp} > 0")
+    if not 0.0 <= args.mirror <= 1.0:
+        sys.exit(f"error: --mirror {args.mirror} is the fraction of mirrored training samples: give 0..1")
     if args.batch_size is None:                 # a rollout sample costs ~8x a single-step one
         args.batch_size = 32 if args.rollout else 64
     if args.rank_weight > 0 and args.rank_negatives - args.rank_hard >= args.batch_size // world:
@@ -439,7 +467,7 @@ if __name__ == "__main__":
                sigreg_directions=args.sigreg_directions, counterfactual=args.counterfactual,
                target_grad=args.target_grad, encoder=args.encoder, init=args.init, warm_steps=warm,
                rank_weight=args.rank_weight, rank_negatives=args.rank_negatives, rank_temp=args.rank_temp,
-               rank_hard=args.rank_hard)
+               rank_hard=args.rank_hard, mirror=args.mirror)
     # The warm-start phase's settings: the single-step default's (no-op when warm_steps = 0).
     cfg_warm = dict(cfg, rollout=False, batch_size=64, max_steps=warm, lr=1e-3, warmup_steps=100)
     if warm and 64 % world:
@@ -518,8 +546,9 @@ if __name__ == "__main__":
             if ckpt["config"].get(k) != cfg[k]:
                 sys.exit(f"error: --resume with {k}={cfg[k]!r} but the checkpoint was made with {k}="
                          f"{ckpt['config'].get(k)!r}: use the same flags, or a new --name")
-        # the ranking term's settings (checkpoints made before it existed had it off)
-        for k, off in (("rank_weight", 0.0), ("rank_negatives", 3), ("rank_hard", 0), ("rank_temp", 0.1)):
+        # the ranking term's and --mirror's settings (checkpoints made before they existed had them off)
+        for k, off in (("rank_weight", 0.0), ("rank_negatives", 3), ("rank_hard", 0), ("rank_temp", 0.1),
+                       ("mirror", 0.0)):
             if ckpt["config"].get(k, off) != cfg[k]:
                 sys.exit(f"error: --resume with {k}={cfg[k]!r} but the checkpoint was made with {k}="
                          f"{ckpt['config'].get(k, off)!r}: use the same flags, or a new --name")
@@ -601,13 +630,16 @@ if __name__ == "__main__":
             dist.barrier()                      # rank 0 computes and caches the features first
         feats = {"train": encode_frames(raw_model, train_ds.frames, device, cache),
                  "val": encode_frames(raw_model, val_ds.frames, device, cache)}
+        if args.mirror > 0:
+            feats["train_flip"] = encode_frames(raw_model, train_ds.frames, device, cache, mirror=True)
         if ddp and master:
             dist.barrier()
-        print0(f"encoded {len(train_ds.frames) + len(val_ds.frames)} frames with the frozen encoder in {time.time() - t0:.1f}s")
+        n_enc = len(train_ds.frames) * (2 if args.mirror > 0 else 1) + len(val_ds.frames)
+        print0(f"encoded {n_enc} frames with the frozen encoder in {time.time() - t0:.1f}s")
         # From here on the features stand in for the frames, which only lewm reads: let the
         # training frames go (5 GB of RAM at 288 maps, next to 13.7 GB of features).
         train_ds.frames = None
-    train_feats, val_feats = feats.get("train"), feats.get("val")
+    train_feats, val_feats, flip_feats = feats.get("train"), feats.get("val"), feats.get("train_flip")
     autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.startswith("cuda") else torch.autocast("cpu", enabled=False)
 
     # --- training loop ---------------------------------------------------------------------
@@ -660,7 +692,11 @@ if __name__ == "__main__":
         # draws the same global batch and directions (each rank then takes its slice).
         g = np.random.default_rng([cfg["seed"], s])
         pick = g.integers(0, len(pw), size=c_p["batch_size"])[rank * local_bs:(rank + 1) * local_bs]
-        batch = make_batch(train_ds, train_feats, pw[pick], T_p, device, args.model, po[pick])
+        # --mirror: which samples are mirrored, drawn after the batch (and only with the flag, so
+        # that runs without it draw exactly what they drew before it existed)
+        flip = (g.random(c_p["batch_size"]) < cfg["mirror"])[rank * local_bs:(rank + 1) * local_bs] \
+            if cfg["mirror"] > 0 else None
+        batch = make_batch(train_ds, train_feats, pw[pick], T_p, device, args.model, po[pick], flip, flip_feats)
         step_gen = torch.Generator(device=device).manual_seed(cfg["seed"] * 1_000_003 + s)
         lr = lr_at(s, c_p)
         for group in opt.param_groups:

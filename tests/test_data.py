@@ -98,6 +98,28 @@ def test_camera_geometry():
     assert abs(cam.ground[v, u, 0] - 10.0) < 1.0 and abs(cam.ground[v, u, 1]) < 0.2
 
 
+def test_mirrored_view_is_the_mirrored_world():
+    """train.py --mirror flips frames left-right and motion Y -> -Y: that is only right if the
+    camera's view of the mirrored world (ground texture, boxes and pose mirrored in Y) is the
+    flipped view of the world. Exact for the ground; the boxes' polygon fill rounds edge pixels
+    differently on the two sides."""
+    cam = D.Camera(D.CameraConfig())
+    rng = np.random.default_rng(0)
+    n, L = 200, 50.0                                              # bounds symmetric in Y: row iy <-> n-1-iy
+    tex = rng.integers(0, 255, (n, n, 3)).astype(float)
+    boxes = np.array([[12.0, 3.0, 0.3, 4.5, 1.9, 0.0, 1.5, 200, 30, 30],       # [x, y, th, l, w, z0, z1, rgb]
+                      [25.0, -4.0, -0.2, 4.5, 1.9, 0.0, 1.5, 30, 60, 180],
+                      [8.0, -2.5, 0.0, 0.3, 0.3, 0.0, 4.6, 230, 230, 30]])
+    pose, M = np.array([-3.0, 1.2, 0.15]), np.array([1.0, -1.0, -1.0])
+    mirrored = boxes * np.r_[1, -1, -1, np.ones(7)]
+    for b, bm in ((boxes[:0], mirrored[:0]), (boxes, mirrored)):
+        img = cam.render(tex, (-L, L), 2 * L / n, pose, b).astype(int)
+        imgm = cam.render(tex[::-1], (-L, L), 2 * L / n, pose * M, bm).astype(int)
+        d = np.abs(img[:, ::-1] - imgm).max(-1)                   # (H, W)
+        assert (d == 0).mean() > (0.999999 if not len(b) else 0.98), (d == 0).mean()
+        assert (img[:, ::-1] != img).any()                        # the view itself is not symmetric
+
+
 def test_traffic_light_pixel_follows_state():
     wc, cc = D.WorldConfig(grid=3, n_agents=0), D.CameraConfig()
     m = D.build_map(7, wc)

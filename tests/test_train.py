@@ -179,6 +179,33 @@ def test_batch_offsets_slide_along_the_window(tiny_data):
         assert torch.equal(a["x"], b["x"]) and torch.allclose(a["a"], b["a"], atol=1e-9)
 
 
+def test_mirrored_samples_flip_frames_features_and_motion(tiny_data):
+    """--mirror: a mirrored sample reads the flipped frames' features (lewm: the flipped frames)
+    and drives the mirrored path (poses (x, y, theta) -> (x, -y, -theta)); the others are as
+    without the flag; and the mirror cache is the encoder's features of the flipped frames."""
+    ds = D.Dataset(tiny_data, "train")
+    n = ds.win.max() + 1
+    feats = torch.arange(n).float()[:, None, None, None]                   # frame index as "feature"
+    feats_flip = -1.0 - feats                                               # a different, known cache
+    idx = np.argsort(-np.abs(ds.actions[:, :, 2]).sum(1))[:6]             # the most turning windows
+    flip = np.array([True, False, True, True, False, False])
+    T = K + 1 + F
+    a = TR.make_batch(ds, feats, idx, T, "cpu", "ad-e2e-jepa", flip=flip, feats_flip=feats_flip)
+    b = TR.make_batch(ds, feats, idx, T, "cpu", "ad-e2e-jepa")
+    assert torch.equal(a["x"][~flip], b["x"][~flip]) and torch.equal(a["a"][~flip], b["a"][~flip])
+    assert torch.equal(a["x"][flip], -1.0 - b["x"][flip])
+    p, q = D.poses_from_actions(b["a"].double().numpy()), D.poses_from_actions(a["a"].double().numpy())
+    assert np.allclose(q[flip], p[flip] * [1, -1, -1], atol=1e-5) and np.abs(p[flip][..., 1]).max() > 0.01
+    fa = TR.make_batch(ds, None, idx, 2, "cpu", "lewm", flip=flip)["x"]    # (B, 2, 3, H, W) frames
+    fb = TR.make_batch(ds, None, idx, 2, "cpu", "lewm")["x"]
+    assert torch.equal(fa[flip], fb[flip].flip(-1)) and torch.equal(fa[~flip], fb[~flip])
+    model = WorldModel(ModelConfig(img_h=ds.frames.shape[1], img_w=ds.frames.shape[2]))
+    frames = ds.frames[:5]
+    want = TR.encode_frames(model, np.ascontiguousarray(frames[:, :, ::-1]), "cpu")
+    assert torch.allclose(TR.encode_frames(model, frames, "cpu", mirror=True), want, atol=1e-6)
+    assert not torch.allclose(TR.encode_frames(model, frames, "cpu").flip(2), want, atol=1e-3)  # not equivariant
+
+
 def test_short_run_lowers_loss(tiny_data, tmp_path):
     out = str(tmp_path)
     run_train(tiny_data, out, "--max-steps", "30", "--name", "r", "--lr", "3e-3")
@@ -204,6 +231,8 @@ def test_warm_start_equals_init_chain_and_resumes(tiny_data, tmp_path, script_er
     # resuming with another objective is refused, naming the flag
     assert "rank_weight" in script_error("train.py", "--data", tiny_data, "--out", out, "--batch-size", "8",
                                          "--warmup-steps", "2", *both, "--name", "cut", "--resume", "--rank-weight", "0.3")
+    assert "mirror" in script_error("train.py", "--data", tiny_data, "--out", out, "--batch-size", "8",
+                                    "--warmup-steps", "2", *both, "--name", "cut", "--resume", "--mirror", "0.5")
     run_train(tiny_data, out, "--max-steps", "3", "--batch-size", "64", "--lr", "1e-3", "--warmup-steps", "100",
               "--name", "single")
     run_train(tiny_data, out, "--rollout", "--max-steps", "4", "--lr", "3e-4", "--name", "chained",
@@ -281,5 +310,6 @@ def test_bad_flags(tiny_data, tmp_path, script_error):
     assert "add --rollout" in script_error("train.py", "--rank-weight", "0.1", "--data", tiny_data)
     assert "--rank-negatives 0" in script_error("train.py", "--rollout", "--rank-weight", "0.1", "--rank-negatives", "0",
                                                 "--data", tiny_data)
+    assert "--mirror 1.5" in script_error("train.py", "--mirror", "1.5", "--data", tiny_data)
     assert "need a larger batch" in script_error("train.py", "--rollout", "--rank-weight", "0.1", "--rank-negatives",
                                                  "8", "--batch-size", "8", "--data", tiny_data)
