@@ -160,6 +160,11 @@ def compose(p0, a):
                      wrap_angle(p0[..., 2] + a[..., 2])], axis=-1)
 
 
+# Left <-> right: a pose or a relative motion (x, y, theta) in the ego frame, mirrored in its
+# x axis, is (x, -y, -theta) (the counterfactual futures below; train.py --mirror).
+MIRROR = np.array([1.0, -1.0, -1.0])
+
+
 def actions_from_poses(poses):
     """(..., T, 3) poses -> (..., T-1, 3) actions a_j = Relative(P_j, P_{j+1})."""
     return relative(poses[..., :-1, :], poses[..., 1:, :])
@@ -898,7 +903,7 @@ def render_counterfactuals(world, log, frac, rng, log_dir, explore=0.5):
         donor = rng.integers(n_win) + K
         P = relative(ego2[donor][None], ego2[donor + 1:donor + 1 + F])       # (F, 3) in the donor's frame
         if rng.random() < 0.5:
-            P = P * np.array([1.0, -1.0, -1.0])                               # mirror: left <-> right
+            P = P * MIRROR                                                     # mirror: left <-> right
         if rng.random() < explore:                                             # (the donor is drawn either way:
             P = explore_future(rng)                                           #  one random stream for both kinds)
         pw = compose(np.broadcast_to(ego2[cur], P.shape), P)                 # world poses to render

@@ -242,7 +242,7 @@ def encode_frames(model, frames, device, cache_dir=None, chunk=256, mirror=False
 # a window of a left-hand-traffic version of the same map, for the cost of one more feature
 # cache. Measured with the default recipe: no better planning than without it (README Findings:
 # a reflected map is not a new map).
-MIRROR = torch.tensor([1.0, -1.0, -1.0])
+MIRROR = torch.from_numpy(D.MIRROR).float()
 
 
 def make_batch(ds, feats, idx, T, device, variant, off=None, flip=None, feats_flip=None):
@@ -541,17 +541,15 @@ if __name__ == "__main__":
         if not os.path.exists(ckpt_path):
             sys.exit(f"error: --resume but no checkpoint at {ckpt_path}: drop --resume or pass the right --name/--out")
         ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        for k in ("model", "rollout", "sigreg_weight", "batch_size", "max_steps", "lr", "seed", "encoder", "init",
-                  "warm_steps"):
-            if ckpt["config"].get(k) != cfg[k]:
+        # The settings a continued run must share with the checkpoint; the value stands in for a
+        # key that checkpoints made before it existed lack (the ranking term, --mirror: off).
+        same = dict.fromkeys(("model", "rollout", "sigreg_weight", "batch_size", "max_steps", "lr", "seed", "encoder",
+                              "init", "warm_steps"))
+        same.update(rank_weight=0.0, rank_negatives=3, rank_hard=0, rank_temp=0.1, mirror=0.0)
+        for k, old in same.items():
+            if ckpt["config"].get(k, old) != cfg[k]:
                 sys.exit(f"error: --resume with {k}={cfg[k]!r} but the checkpoint was made with {k}="
-                         f"{ckpt['config'].get(k)!r}: use the same flags, or a new --name")
-        # the ranking term's and --mirror's settings (checkpoints made before they existed had them off)
-        for k, off in (("rank_weight", 0.0), ("rank_negatives", 3), ("rank_hard", 0), ("rank_temp", 0.1),
-                       ("mirror", 0.0)):
-            if ckpt["config"].get(k, off) != cfg[k]:
-                sys.exit(f"error: --resume with {k}={cfg[k]!r} but the checkpoint was made with {k}="
-                         f"{ckpt['config'].get(k, off)!r}: use the same flags, or a new --name")
+                         f"{ckpt['config'].get(k, old)!r}: use the same flags, or a new --name")
         if ckpt["data_hash"] != data_hash:
             sys.exit(f"error: checkpoint was trained on data {ckpt['data_hash']}, {args.data} is {data_hash}")
         mcfg = saved_mcfg(ckpt["model_config"], f"--resume {ckpt_path}")
