@@ -37,8 +37,10 @@ Run:
   python data.py --show           # contact sheet + vocabulary picture in DIR/
 """
 import argparse
+import bisect
 import hashlib
 import json
+import math
 import os
 import shutil
 import sys
@@ -463,8 +465,8 @@ def ground_texture(m, wc: WorldConfig):
     # Fine asphalt/grass grain at ~1-3 m scale so that the ground itself shows optical flow.
     grain = rng.uniform(0.88, 1.12, size=(n // 20, n // 20)).astype(np.float32)
     grain = np.asarray(Image.fromarray(grain, mode="F").resize((n, n), Image.BILINEAR))
-    tex = np.clip(tex * grain[..., None], 0, 255)
-    return tex.astype(np.uint8)   # (n, n, 3), row = y, col = x
+    tex *= grain[..., None]                  # in place: the texture is ~4000 x 4000 x 3
+    return np.clip(tex, 0, 255, out=tex).astype(np.uint8)   # (n, n, 3), row = y, col = x
 
 
 # -----------------------------------------------------------------------------------------
@@ -503,6 +505,10 @@ class Camera:
         sky_t = np.clip(v / self.H, 0, 1)[..., None]
         self.sky = (np.array([110, 160, 230]) * (1 - sky_t) + np.array([200, 215, 235]) * sky_t)
         self.haze = np.array([200, 210, 225], float)
+        # What does not depend on the pose, computed once: the haze term of the fog blend, and
+        # the pixels that never see the ground (sky above the horizon, haze beyond max_dist).
+        self.haze_fog = self.haze * (1 - self.fog)
+        self.background = np.where(np.isinf(self.dist)[..., None], self.sky, self.haze)
 
     def project(self, pts_ego):
         """Ego-frame 3-D points (..., 3) -> pixel (u, v) at supersampled res and depth z_cam."""
@@ -525,8 +531,8 @@ class Camera:
         inside = self.is_ground & (wx > bounds[0]) & (wx < bounds[1]) & (wy > bounds[0]) & (wy < bounds[1])
         ground = np.where(inside[..., None], tex[np.where(inside, iy, 0), np.where(inside, ix, 0)],
                           np.array([95, 125, 60], float))
-        ground = ground * self.fog + self.haze * (1 - self.fog)
-        img = np.where(self.is_ground[..., None], ground, np.where(np.isinf(self.dist)[..., None], self.sky, self.haze))
+        ground = ground * self.fog + self.haze_fog                      # distance haze
+        img = np.where(self.is_ground[..., None], ground, self.background)
         im = Image.fromarray(img.astype(np.uint8))
         if len(boxes):
             self._draw_boxes(ImageDraw.Draw(im), pose, boxes)
@@ -614,16 +620,33 @@ class World:
             self.cum.append(cum); self.head.append(h)
             self.vlim.append(np.minimum(np.sqrt(2.5 / np.maximum(kappa, 1e-4)), 30.0))
         self.length = np.array([c[-1] for c in self.cum])
+        # The simulator asks for one point at a time, ~20k times per log: Python lists and a
+        # pure-Python lookup (lane_xyh) are ~8x faster there than np.interp on a scalar.
+        self._cum = [c.tolist() for c in self.cum]
+        self._xs = [p[:, 0].tolist() for p in self.lanes]
+        self._ys = [p[:, 1].tolist() for p in self.lanes]
+        self._seg_heading = [np.arctan2(d[:, 1], d[:, 0]).tolist() for d in (np.diff(p, axis=0) for p in self.lanes)]
         self._tex, self._camera = None, None
 
-    def lane_pose(self, lid, s):
-        """Point and heading at arc length s along lane lid."""
-        cum, p = self.cum[lid], self.lanes[lid]
+    def lane_xyh(self, lid, s):
+        """(x, y, heading) at arc length s along lane lid, as Python floats: the lane's polyline
+        interpolated linearly (np.interp's formula, term for term, so the bits are the same) and the
+        heading of the segment s lies on."""
+        cum, xs, ys = self._cum[lid], self._xs[lid], self._ys[lid]
         s = min(max(s, 0.0), cum[-1])
-        x, y = np.interp(s, cum, p[:, 0]), np.interp(s, cum, p[:, 1])
-        k = min(np.searchsorted(cum, s, side="right") - 1, len(cum) - 2)
-        d = p[k + 1] - p[k]
-        return np.array([x, y]), np.arctan2(d[1], d[0])
+        j = bisect.bisect_right(cum, s) - 1          # cum[j] <= s < cum[j+1]
+        if j == len(cum) - 1 or cum[j] == s:         # on a vertex (np.interp returns it as is)
+            x, y = xs[j], ys[j]
+        else:
+            ds = s - cum[j]
+            x = (xs[j + 1] - xs[j]) / (cum[j + 1] - cum[j]) * ds + xs[j]
+            y = (ys[j + 1] - ys[j]) / (cum[j + 1] - cum[j]) * ds + ys[j]
+        return x, y, self._seg_heading[lid][min(j, len(cum) - 2)]
+
+    def lane_pose(self, lid, s):
+        """Point (2,) and heading at arc length s along lane lid."""
+        x, y, h = self.lane_xyh(lid, s)
+        return np.array([x, y]), h
 
     # --- rendering -------------------------------------------------------------------------
     def camera(self):
@@ -733,15 +756,23 @@ class World:
         T = int(round((warmup + seconds) * HZ_SIM))
         rec = dict(ego=[], ego_speed=[], command=[], lane_change=[], agents=[], agent_speed=[], lights=[])
         t0 = rng.uniform(0, LIGHT_CYCLE)
+        n = n_ag + 1
+        # Distance from each vehicle's reference point to its front bumper (the ego's reference is
+        # its rear axle, the others' their center).
+        front = length / 2 + np.where(np.arange(n) == 0, REAR_AXLE_TO_CENTER, 0.0)
+        front_l, length_l, lane_len = front.tolist(), length.tolist(), self.length.tolist()
+        vlim_min = [float(vl.min()) for vl in self.vlim]
+        idm_root = 2 * math.sqrt(1.5 * 2.0)         # 2 sqrt(a b) of IDM, a = 1.5, b = 2.0 m/s^2
         for step in range(T + 1):
             t = t0 + step * dt
             lights = light_states(m, t)
-            pos = np.zeros((n_ag + 1, 2)); hd = np.zeros(n_ag + 1)
-            for i in range(n_ag + 1):
-                if i == 0:
-                    pos[0], hd[0] = ego_xy_heading()
-                else:
-                    pos[i], hd[i] = self.lane_pose(lane[i], s[i])
+            # The per-vehicle control below works on Python floats (this step's snapshot of the
+            # state): a scalar op on a numpy element costs ~10x a float op, with the same bits.
+            lane_l, nxt_l, s_l, v_l, v0_l = lane.tolist(), nxt.tolist(), s.tolist(), v.tolist(), v0.tolist()
+            pos = np.zeros((n, 2)); hd = np.zeros(n)
+            pos[0], hd[0] = ego_xy_heading()
+            for i in range(1, n):
+                pos[i, 0], pos[i, 1], hd[i] = self.lane_xyh(lane_l[i], s_l[i])
             center = pos.copy()
             center[0] += REAR_AXLE_TO_CENTER * np.array([np.cos(hd[0]), np.sin(hd[0])])
             if step >= int(round(warmup * HZ_SIM)):
@@ -755,58 +786,66 @@ class World:
             # --- longitudinal control: IDM towards the car ahead on the route, stop lines,
             # curve speed limits (all as virtual obstacles / decelerations; take the minimum).
             occ = {}
-            for i in range(n_ag + 1):
-                occ.setdefault(lane[i], []).append(i)
-            acc = np.zeros(n_ag + 1)
-            front = length / 2 + np.where(np.arange(n_ag + 1) == 0, REAR_AXLE_TO_CENTER, 0.0)
-            for i in range(n_ag + 1):
+            for i in range(n):
+                occ.setdefault(lane_l[i], []).append(i)
+            # Every vehicle's view of every other, in its own frame, in one batched matmul:
+            # rel[i, j] = (pos_j - pos_i) @ R(hd_i), R = [[cos, -sin], [sin, cos]]  -> (n, n, 2)
+            cs, sn = np.cos(hd), np.sin(hd)
+            R = np.stack([np.stack([cs, -sn], -1), np.stack([sn, cs], -1)], -2)          # (n, 2, 2)
+            rel = np.matmul(pos[None] - pos[:, None], R)                                # (n, n, 2)
+            # Anything right in front (crossing traffic inside a junction): (n, n) bool.
+            near = (rel[..., 0] > 0.5) & (rel[..., 0] < 12 + front[:, None]) & (np.abs(rel[..., 1]) < 1.8)
+            np.fill_diagonal(near, False)
+            ahead = [[] for _ in range(n)]          # ahead[i]: gaps to what is right in front of i
+            for i, j in zip(*np.nonzero(near)):
+                ahead[i].append((float(rel[i, j, 0]) - front_l[i] - 2.5, 0.0))
+            acc = np.zeros(n)
+            for i in range(n):
+                li, ni, si, vi, fi = lane_l[i], nxt_l[i], s_l[i], v_l[i], front_l[i]
                 gaps = []                           # (gap to rear bumper, leader speed)
-                off, route = -s[i], [lane[i], nxt[i]]
-                if nxt[i] >= 0:
-                    route.append(succ[nxt[i]][0])
+                off, route = -si, [li, ni]
+                if ni >= 0:
+                    route.append(int(succ[ni][0]))
                 for k, l in enumerate(route):
                     if l < 0:
                         break
                     best = None
                     for j in occ.get(l, ()):
-                        if j != i and (k > 0 or s[j] > s[i]):
-                            g = off + s[j] - front[i] - (length[j] / 2 if j else EGO_LENGTH - front[0])
-                            best = (g, v[j]) if best is None or g < best[0] else best
+                        if j != i and (k > 0 or s_l[j] > si):
+                            g = off + s_l[j] - fi - (length_l[j] / 2 if j else EGO_LENGTH - front_l[0])
+                            best = (g, v_l[j]) if best is None or g < best[0] else best
                     if best is not None:
                         gaps.append(best)
                         break
-                    off += self.length[l]
+                    off += lane_len[l]
                     if off > 60:
                         break
-                # Anything right in front (crossing traffic inside a junction).
-                rel = (pos - pos[i]) @ np.array([[np.cos(hd[i]), -np.sin(hd[i])], [np.sin(hd[i]), np.cos(hd[i])]])
-                near = (rel[:, 0] > 0.5) & (rel[:, 0] < 12 + front[i]) & (np.abs(rel[:, 1]) < 1.8)
-                near[i] = False
-                for j in np.flatnonzero(near):
-                    gaps.append((rel[j, 0] - front[i] - 2.5, 0.0))
+                gaps += ahead[i]
                 # Stop line: red (or yellow when we can stop comfortably) on our approach.
-                st = m["lane_stop"][lane[i]]
-                if st >= 0 and m["lane_kind"][lane[i]] == 0:
-                    gap = self.length[lane[i]] - 1.0 - front[i] - s[i]
-                    if gap > -0.5 and ((lights[st] == RED and v[i] ** 2 / (2 * max(gap, 0.1)) < 6.0) or
-                                       (lights[st] == YELLOW and v[i] ** 2 / (2 * max(gap, 0.1)) < 3.0)):
+                st = m["lane_stop"][li]
+                if st >= 0 and m["lane_kind"][li] == 0:
+                    gap = lane_len[li] - 1.0 - fi - si
+                    if gap > -0.5 and ((lights[st] == RED and vi ** 2 / (2 * max(gap, 0.1)) < 6.0) or
+                                       (lights[st] == YELLOW and vi ** 2 / (2 * max(gap, 0.1)) < 3.0)):
                         gaps.append((gap + 2.0, 0.0))
-                vd = v0[i]
-                a = 1.5 * (1 - (v[i] / vd) ** 4)
+                vd = v0_l[i]
+                a = 1.5 * (1 - (vi / vd) ** 4)
                 for g, vl in gaps:                  # IDM: s* = s0 + v T + v dv / (2 sqrt(a b))
-                    sstar = 2.0 + v[i] * 1.2 + v[i] * (v[i] - vl) / (2 * np.sqrt(1.5 * 2.0))
-                    a = min(a, 1.5 * (1 - (v[i] / vd) ** 4 - (max(sstar, 0) / max(g, 0.1)) ** 2))
-                # Curves: decelerate to meet the speed limit of the road ahead.
-                ahead_s = [self.cum[lane[i]] - s[i]]
-                ahead_v = [self.vlim[lane[i]]]
-                if nxt[i] >= 0:
-                    ahead_s.append(self.cum[nxt[i]] + self.length[lane[i]] - s[i]); ahead_v.append(self.vlim[nxt[i]])
-                ds, vl = np.concatenate(ahead_s), np.concatenate(ahead_v)
-                sel = (ds > -1.0) & (ds < 50.0)
-                if sel.any():
-                    need = (vl[sel] ** 2 - v[i] ** 2) / (2 * np.maximum(ds[sel], 1.0))
-                    a = min(a, need.min() if (vl[sel] < v[i]).any() else a)
-                acc[i] = np.clip(a, -6.0, 1.5)
+                    sstar = 2.0 + vi * 1.2 + vi * (vi - vl) / idm_root
+                    a = min(a, 1.5 * (1 - (vi / vd) ** 4 - (max(sstar, 0) / max(g, 0.1)) ** 2))
+                # Curves: decelerate to meet the speed limit of the road ahead (nothing to do when
+                # both lanes' limits are above our speed everywhere, the common case).
+                if vlim_min[li] < vi or (ni >= 0 and vlim_min[ni] < vi):
+                    ahead_s = [self.cum[li] - si]
+                    ahead_v = [self.vlim[li]]
+                    if ni >= 0:
+                        ahead_s.append(self.cum[ni] + lane_len[li] - si); ahead_v.append(self.vlim[ni])
+                    ds, vl = np.concatenate(ahead_s), np.concatenate(ahead_v)
+                    sel = (ds > -1.0) & (ds < 50.0)
+                    if sel.any():
+                        need = (vl[sel] ** 2 - vi ** 2) / (2 * np.maximum(ds[sel], 1.0))
+                        a = min(a, need.min() if (vl[sel] < vi).any() else a)
+                acc[i] = min(max(a, -6.0), 1.5)     # clip to [-6, 1.5] m/s^2
             v = np.maximum(v + acc * dt, 0.0)
             s = s + v * dt
             # Lane transitions.
@@ -1186,7 +1225,8 @@ def build_vocab(futures, k, seed=0, iters=25):
     C[0] = X[rng.integers(len(X))]
     d2 = ((X - C[0]) ** 2).sum(1)
     for j in range(1, k):
-        p = d2 / d2.sum() if d2.sum() > 0 else np.full(len(X), 1 / len(X))
+        total = d2.sum()
+        p = d2 / total if total > 0 else np.full(len(X), 1 / len(X))
         C[j] = X[rng.choice(len(X), p=p)]
         d2 = np.minimum(d2, ((X - C[j]) ** 2).sum(1))
     xx = (X ** 2).sum(1)
@@ -1195,9 +1235,14 @@ def build_vocab(futures, k, seed=0, iters=25):
         dist = np.empty(len(X))
         cc = (C ** 2).sum(1)
         for a in range(0, len(X), 4096):                                       # chunked (S, k) distances
-            D = xx[a:a + 4096, None] - 2 * X[a:a + 4096] @ C.T + cc[None]
+            # ||x - c||^2 = ||x||^2 - 2 x.c + ||c||^2, built in place in one (4096, k) array instead
+            # of three temporaries (scaling by -2 is exact: the bits of the one-line expression)
+            D = X[a:a + 4096] @ C.T                                             # (chunk, k)
+            D *= -2
+            D += xx[a:a + 4096, None]
+            D += cc[None]
             assign[a:a + 4096] = D.argmin(1)
-            dist[a:a + 4096] = D.min(1)
+            dist[a:a + 4096] = D[np.arange(len(D)), assign[a:a + 4096]]
         counts = np.bincount(assign, minlength=k)
         sums = np.zeros_like(C)
         np.add.at(sums, assign, X)

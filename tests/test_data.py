@@ -26,6 +26,22 @@ def test_action_pose_round_trip():
     assert np.allclose(a1, [2.0, 0.0, 0.0], atol=1e-12)
 
 
+def test_lane_lookup_is_np_interp():
+    """World.lane_xyh (the simulator's pure-Python lookup) returns the bits of the obvious numpy
+    version: np.interp of the polyline and the heading of the segment s falls on."""
+    cfg = D.DataConfig.tiny()
+    w = D.World(D.build_map(3, cfg.world), cfg.world)
+    rng = np.random.default_rng(0)
+    for lid in range(0, len(w.lanes), 3):
+        cum, p = w.cum[lid], w.lanes[lid]
+        for s in np.concatenate([rng.uniform(-2, cum[-1] + 2, 40), cum[:5], cum[-2:], [0.0, -0.0]]):
+            sc = min(max(s, 0.0), cum[-1])
+            k = min(np.searchsorted(cum, sc, side="right") - 1, len(cum) - 2)
+            d = p[k + 1] - p[k]
+            want = (np.interp(sc, cum, p[:, 0]), np.interp(sc, cum, p[:, 1]), np.arctan2(d[1], d[0]))
+            assert w.lane_xyh(lid, float(s)) == want
+
+
 def test_windows_stay_inside_one_log(tiny_data):
     ds = D.Dataset(tiny_data, "train")
     starts = np.cumsum([0] + [(len(l["ego"]) - 1) // D.STEP + 1 for l in ds.logs])

@@ -246,8 +246,10 @@ def test_warm_start_equals_init_chain_and_resumes(tiny_data, tmp_path, script_er
 
 
 def test_two_processes_match_one(tiny_data, tmp_path):
+    # --mirror 0.5: the flip draws are global too (each rank takes its slice of them), so the
+    # mirrored samples, their second feature cache and the flipped actions are covered as well
     out = str(tmp_path)
-    args = ["--max-steps", "3", "--eval-interval", "3"]
+    args = ["--max-steps", "3", "--eval-interval", "3", "--mirror", "0.5"]
     run_train(tiny_data, out, *args, "--name", "one")
     run_train(tiny_data, out, *args, "--name", "two", nproc=2)
     a, b = history(out, "one")["model"], history(out, "two")["model"]
