@@ -625,7 +625,9 @@ class World:
         self._cum = [c.tolist() for c in self.cum]
         self._xs = [p[:, 0].tolist() for p in self.lanes]
         self._ys = [p[:, 1].tolist() for p in self.lanes]
-        self._seg_heading = [np.arctan2(d[:, 1], d[:, 0]).tolist() for d in (np.diff(p, axis=0) for p in self.lanes)]
+        self._head = [h.tolist() for h in self.head]      # segment k's heading; the last vertex repeats it
+        self._length = self.length.tolist()
+        self._vlim_min = [float(vl.min()) for vl in self.vlim]
         self._tex, self._camera = None, None
 
     def lane_xyh(self, lid, s):
@@ -641,7 +643,7 @@ class World:
             ds = s - cum[j]
             x = (xs[j + 1] - xs[j]) / (cum[j + 1] - cum[j]) * ds + xs[j]
             y = (ys[j + 1] - ys[j]) / (cum[j + 1] - cum[j]) * ds + ys[j]
-        return x, y, self._seg_heading[lid][min(j, len(cum) - 2)]
+        return x, y, self._head[lid][j]
 
     def lane_pose(self, lid, s):
         """Point (2,) and heading at arc length s along lane lid."""
@@ -760,8 +762,7 @@ class World:
         # Distance from each vehicle's reference point to its front bumper (the ego's reference is
         # its rear axle, the others' their center).
         front = length / 2 + np.where(np.arange(n) == 0, REAR_AXLE_TO_CENTER, 0.0)
-        front_l, length_l, lane_len = front.tolist(), length.tolist(), self.length.tolist()
-        vlim_min = [float(vl.min()) for vl in self.vlim]
+        front_l, length_l, lane_len, vlim_min = front.tolist(), length.tolist(), self._length, self._vlim_min
         idm_root = 2 * math.sqrt(1.5 * 2.0)         # 2 sqrt(a b) of IDM, a = 1.5, b = 2.0 m/s^2
         for step in range(T + 1):
             t = t0 + step * dt
