@@ -95,7 +95,10 @@ class CameraConfig:
 class DataConfig:
     seed: int = 0
     log_seconds: float = 60.0
-    train_maps: int = 24
+    # 72 training maps of 6 logs each (24 until the fifteenth session): the learned dynamics
+    # overfit 24 maps, and 72 plan better at about the same `train.py --rollout` wall time (README
+    # "Training"). Map seeds are base+0..n-1, so a build with fewer maps is a prefix of this one.
+    train_maps: int = 72
     train_logs_per_map: int = 6
     val_maps: int = 2
     val_logs_per_map: int = 3
@@ -1365,10 +1368,10 @@ def main(argv=None):
     ap.add_argument("--vocab-size", type=int, default=None, help="k-means anchors (default 8192; tiny: 64)")
     ap.add_argument("--bench", action="store_true", help="print simulation and rendering throughput, build nothing")
     ap.add_argument("--train-maps", type=int, default=None,
-                    help="training maps (default 24); val and test keep their maps, so runs compare")
+                    help="training maps (default 72); val and test keep their maps, so runs compare")
     ap.add_argument("--train-logs-per-map", type=int, default=None,
                     help="logs driven on each training map (default 6); with --train-maps, trades "
-                         "map variety against logs at a fixed dataset size (72 x 2 = 24 x 6 logs)")
+                         "map variety against logs at a fixed dataset size (216 x 2 = 72 x 6 logs)")
     ap.add_argument("--counterfactual", type=float, default=None,
                     help="fraction of training windows that also get a counterfactual future (default 0)")
     args = ap.parse_args(argv)

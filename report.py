@@ -32,9 +32,10 @@ import numpy as np
 
 from metrics import KEYS as SUB      # the EPDMS sub-metrics in Table 4's column order (numpy only)
 
-MAIN = (("ad-e2e-jepa", "AD-E2E-JEPA (`python train.py`: 4500 single-step steps)"),
-        ("ad-e2e-jepa-rollout", "+ rollout (`python train.py --rollout`: + 500 rollout steps)"),
-        ("ad-e2e-jepa-nosigreg", "without SIGReg (`--no-sigreg`, 500 steps)"))
+# The main rows; {steps} is filled in from the run's own train.json (reproduce.sh's STEPS knob).
+MAIN = (("ad-e2e-jepa", "AD-E2E-JEPA (`train.py`: {steps} single-step steps)"),
+        ("ad-e2e-jepa-rollout", "+ rollout (`train.py --rollout`: + {steps} rollout steps)"),
+        ("ad-e2e-jepa-nosigreg", "without SIGReg (`--no-sigreg`, {steps} steps)"))
 MATCHED = ("lewm", "dino-wm", "jepa-wm", "ad-e2e-jepa")
 
 
@@ -103,6 +104,8 @@ def report(out):
         if not plans:
             continue
         keys = [k for k, _ in PLAN_COLS] + list(SUB) + ["cost_rank_corr", "scenes", "goal_dist"]
+        t = load(os.path.join(out, f"{run}-s{seeds_of(out, run)[0]}", "train.json"), missing)
+        label = label.format(steps=t["config"]["max_steps"] if t else "?")
         main[run] = dict(label=label, seeds=len(plans), **{k: stats([p.get(k) for p in plans]) for k in keys})
         if ref is None:
             ref = plans[0]                       # reference rows: the same test scenes for every plan
@@ -145,7 +148,7 @@ def report(out):
                 continue
             res["matched"][os.path.basename(d)] = dict(train=t["final"], plan=p)
             rows.append(matched_row(m, t["final"], p))
-    # the default (4500 steps, about one dense run's training wall time) on the same scenes
+    # the single-step default (about one dense run's training wall time) on the same scenes
     for path in sorted(glob.glob(os.path.join(out, "ad-e2e-jepa-s0", "plan_vocab256_test[0-9]*.json"))):
         t, p = load(os.path.join(out, "ad-e2e-jepa-s0", "train.json"), missing), load(path, missing)
         res["matched"]["ad-e2e-jepa-s0 (" + os.path.basename(path) + ")"] = dict(train=t["final"], plan=p)

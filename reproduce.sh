@@ -35,7 +35,14 @@ BASE_STEPS=${BASE_STEPS:-300}
 PLAN_DENSE=${PLAN_DENSE:-20}
 SWEEP_SCENES=${SWEEP_SCENES:-25}
 OUT=${OUT:-out/repro}
-mkdir -p "$OUT" results
+# The README's Results were made on 24 training maps with 4500-step single-step runs, the
+# defaults until the fifteenth session (now 72 maps and 3000 steps, README "Training"). These two
+# knobs keep that recipe, so that this script regenerates those numbers;
+# TRAIN_MAPS=72 STEPS=3000 bash reproduce.sh (into a new OUT) runs the tables on today's defaults.
+TRAIN_MAPS=${TRAIN_MAPS:-24}
+STEPS=${STEPS:-4500}
+DATA=${DATA:-data/toy-$TRAIN_MAPS}
+mkdir -p "$OUT" results "$(dirname "$DATA")"
 # The README's Results were planned with the plain rollout (model.rollout), before plan.py's
 # default became the cached plan_rollout (same numbers up to bf16 rounding, ~1.4x faster): keep
 # it, so that this script regenerates those numbers bit for bit. PLAN="" bash reproduce.sh (into
@@ -44,6 +51,7 @@ read -r -a PLAN <<< "${PLAN---plain-rollout}"
 # The knobs are part of what $OUT holds: reusing it with other values would mix two experiments.
 knobs="BASE_STEPS=$BASE_STEPS PLAN_DENSE=$PLAN_DENSE SWEEP_SCENES=$SWEEP_SCENES"
 [[ "${PLAN[*]-}" == "--plain-rollout" ]] || knobs="$knobs PLAN=${PLAN[*]-}"   # recorded when not the default
+[[ "$TRAIN_MAPS $STEPS" == "24 4500" ]] || knobs="$knobs TRAIN_MAPS=$TRAIN_MAPS STEPS=$STEPS"   # likewise
 if [[ -f "$OUT/knobs" && "$(cat "$OUT/knobs")" != "$knobs" ]]; then
   echo "error: $OUT was made with $(cat "$OUT/knobs"), this run has $knobs: pass another OUT=... or delete $OUT" >&2
   exit 1
@@ -56,7 +64,7 @@ train() {
   if [[ -f "$OUT/$name/train.json" ]]; then echo "reproduce: $OUT/$name finished, skipped"; return; fi
   local resume=()
   if [[ -f "$OUT/$name/ckpt.pt" ]]; then resume=(--resume); echo "reproduce: resuming $OUT/$name"; fi
-  python train.py "$@" --out "$OUT" --name "$name" "${resume[@]}"
+  python train.py "$@" --data "$DATA" --out "$OUT" --name "$name" "${resume[@]}"
 }
 # once JSON COMMAND...: run COMMAND unless its output JSON exists (plan.py, transfer.py, bench.py).
 once() {
@@ -65,7 +73,7 @@ once() {
   "$@" --json "$json"
 }
 
-python data.py                                              # builds data/toy if missing or stale
+python data.py --out "$DATA" --train-maps "$TRAIN_MAPS"      # builds $DATA if missing or stale
 # Table 1, matched budget: every variant sees BASE_STEPS x 64 samples of the same data.
 for m in lewm dino-wm jepa-wm ad-e2e-jepa; do
   train "$m-$BASE_STEPS-s0" --model "$m" --max-steps "$BASE_STEPS" --eval-interval "$BASE_STEPS"
@@ -74,9 +82,9 @@ for m in lewm dino-wm jepa-wm ad-e2e-jepa; do
 done
 # Table 1 main rows and the SIGReg ablation, SEEDS seeds each, the whole test split.
 for seed in $(seq 0 $((SEEDS - 1))); do
-  train "ad-e2e-jepa-s$seed" --seed "$seed"
-  # `train.py --rollout` = the single-step run above + 500 rollout steps; --init reuses that run
-  # instead of training its 4500 warm-start steps again (bit-identical, tested).
+  train "ad-e2e-jepa-s$seed" --max-steps "$STEPS" --seed "$seed"
+  # `train.py --rollout --warm-steps $STEPS` = the single-step run above + 500 rollout steps;
+  # --init reuses that run instead of training its warm-start steps again (bit-identical, tested).
   train "ad-e2e-jepa-rollout-s$seed" --rollout --init "$OUT/ad-e2e-jepa-s$seed/ckpt.pt" --max-steps 500 --lr 3e-4 \
     --seed "$seed"
   train "ad-e2e-jepa-nosigreg-s$seed" --no-sigreg --max-steps 500 --eval-interval 250 --seed "$seed"

@@ -298,8 +298,9 @@ def parse_args(argv=None):
                                                  "needed by 'random' too, for the encoder and projector shapes")
     ap.add_argument("--data", default=None, help="dataset folder (default: the one the checkpoint was trained on)")
     ap.add_argument("--freeze-projector", action="store_true", help="ablation: train the decoder head only")
-    # 3000 x 128 = 24 epochs of the toy's 15,840 train windows (the paper trains 30 epochs). Measured on the
-    # shared 2-core CPU box, one thread: ~80-95 ms/step, ~5 min per seed with the evaluation.
+    # 3000 x 128 = 384,000 samples: 24 epochs of the 24-map data's 15,840 train windows (Table 3), 8 of the
+    # default 72-map data's 47,520 (the paper trains 30 epochs). Measured on the shared 2-core CPU box,
+    # one thread: ~80-95 ms/step, ~5 min per seed with the evaluation.
     ap.add_argument("--steps", type=int, default=3000, help="optimizer steps per seed")
     ap.add_argument("--batch-size", type=int, default=128)
     ap.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (AdamW)")

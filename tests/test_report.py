@@ -28,6 +28,8 @@ def test_main_rows_are_mean_and_std_over_seeds_and_sweep_is_ordered_by_n(tmp_pat
     for seed, v in ((0, 50.0), (1, 60.0), (2, 61.0)):
         write(f"{out}/ad-e2e-jepa-s{seed}/plan_vocab256_test.json", fake_plan(v))
     write(f"{out}/ad-e2e-jepa-rollout-s0/plan_vocab256_test.json", fake_plan(70.0))
+    write(f"{out}/ad-e2e-jepa-rollout-s0/train.json", {"final": {"step": 321, "val_loss": 0.5, "eff_rank": 30.0, "dim": 32},
+                                                             "config": {"max_steps": 321}})
     for n in (2048, 256, 1024):                       # glob order is not numeric order
         write(f"{out}/ad-e2e-jepa-sweep-s0/plan_vocab{n}_test.json", fake_plan(n / 100, vocab=n, scenes=25))
     res, md = R.report(out)
@@ -35,7 +37,10 @@ def test_main_rows_are_mean_and_std_over_seeds_and_sweep_is_ordered_by_n(tmp_pat
     assert n == 3 and np.isclose(m, np.mean([50, 60, 61])) and np.isclose(sd, np.std([50, 60, 61]))
     assert f"{np.mean([50, 60, 61]):.1f} ± {np.std([50, 60, 61]):.1f}" in md
     assert res["table1"]["ad-e2e-jepa-rollout"]["epdms"] == [70.0, 0.0, 1]
-    assert "| + rollout (`python train.py --rollout`: + 500 rollout steps) | 1 | 70.0 |" in md
+    # the labels name the steps each row's own train.json records; a row without one says so
+    assert "| + rollout (`train.py --rollout`: + 321 rollout steps) | 1 | 70.0 |" in md
+    assert "| AD-E2E-JEPA (`train.py`: ? single-step steps) | 3 |" in md
+    assert any(p.endswith("ad-e2e-jepa-s0/train.json") for p in res["missing"])
     assert list(res["sweep"]) == [256, 1024, 2048]
     # runs that reproduce.sh makes but this folder lacks are listed, not skipped silently
     assert any(p.endswith("bench.json") for p in res["missing"]) and "## Missing" in md

@@ -107,3 +107,20 @@ def test_changed_knobs_are_refused(tmp_path):
     assert r.returncode != 0 and "PLAN=" in r.stderr and calls == []
     r, calls = run_script(tmp_path, tmp_path / "repro-cached", PLAN="")
     assert r.returncode == 0 and not any("--plain-rollout" in c for c in calls)
+
+
+def test_recipe_knobs_pin_the_results_and_are_refused_when_changed(tmp_path):
+    # By default the script keeps the Results' recipe (24 maps, 4500 single-step steps), whatever
+    # data.py and train.py default to now; TRAIN_MAPS / STEPS run it on another recipe.
+    out = tmp_path / "repro"
+    r, calls = run_script(tmp_path, out)
+    assert r.returncode == 0, r.stderr
+    assert calls[0][:5] == ["data.py", "--out", "data/toy-24", "--train-maps", "24"]
+    assert all(flag(c, "--data") == "data/toy-24" for c in calls if c[0] == "train.py")
+    assert flag(next(c for c in calls if flag(c, "--name") == "ad-e2e-jepa-s0"), "--max-steps") == "4500"
+    r, calls = run_script(tmp_path, out, TRAIN_MAPS="72", STEPS="3000")
+    assert r.returncode != 0 and "TRAIN_MAPS=72 STEPS=3000" in r.stderr and calls == []
+    r, calls = run_script(tmp_path, tmp_path / "repro72", TRAIN_MAPS="72", STEPS="3000")
+    assert r.returncode == 0, r.stderr
+    assert calls[0][:5] == ["data.py", "--out", "data/toy-72", "--train-maps", "72"]
+    assert flag(next(c for c in calls if flag(c, "--name") == "ad-e2e-jepa-s0"), "--max-steps") == "3000"
