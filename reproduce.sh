@@ -41,7 +41,9 @@ OUT=${OUT:-out/repro}
 # TRAIN_MAPS=72 STEPS=3000 bash reproduce.sh (into a new OUT) runs the tables on today's defaults.
 TRAIN_MAPS=${TRAIN_MAPS:-24}
 STEPS=${STEPS:-4500}
-DATA=${DATA:-data/toy-$TRAIN_MAPS}
+# Its own data folder per recipe (data.py rebuilds a folder whose settings differ, so pointing
+# this at another recipe's folder would overwrite it).
+DATA=data/toy-$TRAIN_MAPS
 mkdir -p "$OUT" results "$(dirname "$DATA")"
 # The README's Results were planned with the plain rollout (model.rollout), before plan.py's
 # default became the cached plan_rollout (same numbers up to bf16 rounding, ~1.4x faster): keep
