@@ -99,12 +99,13 @@ def report(out):
     # --- Table 1 and Table 4, the main rows: mean ± std over the seeds --------------------------
     main, ref = {}, None
     for run, label in MAIN:
-        plans = [load(os.path.join(out, f"{run}-s{s}", "plan_vocab256_test.json"), missing) for s in seeds_of(out, run)]
+        seeds = seeds_of(out, run)
+        plans = [load(os.path.join(out, f"{run}-s{s}", "plan_vocab256_test.json"), missing) for s in seeds]
         plans = [p for p in plans if p]
         if not plans:
             continue
         keys = [k for k, _ in PLAN_COLS] + list(SUB) + ["cost_rank_corr", "scenes", "goal_dist"]
-        t = load(os.path.join(out, f"{run}-s{seeds_of(out, run)[0]}", "train.json"), missing)
+        t = load(os.path.join(out, f"{run}-s{seeds[0]}", "train.json"), missing)
         label = label.format(steps=t["config"]["max_steps"] if t else "?")
         main[run] = dict(label=label, seeds=len(plans), **{k: stats([p.get(k) for p in plans]) for k in keys})
         if ref is None:
