@@ -35,15 +35,18 @@ BASE_STEPS=${BASE_STEPS:-300}
 PLAN_DENSE=${PLAN_DENSE:-20}
 SWEEP_SCENES=${SWEEP_SCENES:-25}
 OUT=${OUT:-out/repro}
-# The README's Results were made on 24 training maps with 4500-step single-step runs, the
-# defaults until the fifteenth session (now 72 maps and 3000 steps, README "Training"). These two
-# knobs keep that recipe, so that this script regenerates those numbers;
-# TRAIN_MAPS=72 STEPS=3000 bash reproduce.sh (into a new OUT) runs the tables on today's defaults.
-TRAIN_MAPS=${TRAIN_MAPS:-24}
-STEPS=${STEPS:-4500}
+# The training recipe: TRAIN_MAPS training maps (data.py --train-maps) and STEPS single-step steps
+# (train.py --max-steps; the rollout rows add 500). The defaults are data.py's and train.py's
+# defaults (72 and 3000, tested), the recipe of the README's Results.
+# TRAIN_MAPS=24 STEPS=4500 bash reproduce.sh (into another OUT) is the recipe that was the default
+# until the fifteenth session, whose tables are kept in docs/results-maps24.md.
+TRAIN_MAPS=${TRAIN_MAPS:-72}
+STEPS=${STEPS:-3000}
 # Its own data folder per recipe (data.py rebuilds a folder whose settings differ, so pointing
-# this at another recipe's folder would overwrite it).
+# this at another recipe's folder would overwrite it); the default recipe's is train.py's default
+# data/toy, so that the quick start's build is reused.
 DATA=data/toy-$TRAIN_MAPS
+[[ "$TRAIN_MAPS" == 72 ]] && DATA=data/toy
 mkdir -p "$OUT" results "$(dirname "$DATA")"
 # The README's Results were planned with the plain rollout (model.rollout), before plan.py's
 # default became the cached plan_rollout (same numbers up to bf16 rounding, ~1.4x faster): keep
@@ -53,10 +56,16 @@ read -r -a PLAN <<< "${PLAN---plain-rollout}"
 # The knobs are part of what $OUT holds: reusing it with other values would mix two experiments.
 knobs="BASE_STEPS=$BASE_STEPS PLAN_DENSE=$PLAN_DENSE SWEEP_SCENES=$SWEEP_SCENES"
 [[ "${PLAN[*]-}" == "--plain-rollout" ]] || knobs="$knobs PLAN=${PLAN[*]-}"   # recorded when not the default
-[[ "$TRAIN_MAPS $STEPS" == "24 4500" ]] || knobs="$knobs TRAIN_MAPS=$TRAIN_MAPS STEPS=$STEPS"   # likewise
-if [[ -f "$OUT/knobs" && "$(cat "$OUT/knobs")" != "$knobs" ]]; then
-  echo "error: $OUT was made with $(cat "$OUT/knobs"), this run has $knobs: pass another OUT=... or delete $OUT" >&2
-  exit 1
+knobs="$knobs TRAIN_MAPS=$TRAIN_MAPS STEPS=$STEPS"
+if [[ -f "$OUT/knobs" ]]; then
+  was=$(cat "$OUT/knobs")
+  # A folder made before these two knobs existed (or when they were recorded only if changed)
+  # used the 24-map, 4500-step recipe.
+  [[ "$was" == *TRAIN_MAPS=* ]] || was="$was TRAIN_MAPS=24 STEPS=4500"
+  if [[ "$was" != "$knobs" ]]; then
+    echo "error: $OUT was made with $was, this run has $knobs: pass another OUT=... or delete $OUT" >&2
+    exit 1
+  fi
 fi
 echo "$knobs" > "$OUT/knobs"
 

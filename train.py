@@ -339,13 +339,18 @@ def plot_curves(history, path):
     im.save(path)
 
 
+# The single-step schedule's default length, which is also --rollout's warm start (README
+# "Training": chosen from the planning-vs-budget table; reproduce.sh's STEPS defaults to it).
+DEFAULT_STEPS = 3000
+
+
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description="Train an AD-E2E-JEPA world model (or a baseline) on the toy world.")
     ap.add_argument("--model", default="ad-e2e-jepa", help="ad-e2e-jepa | jepa-wm | dino-wm | lewm")
     ap.add_argument("--rollout", action="store_true", help="Eq. 12: teacher forcing over F windows + rollout losses")
     ap.add_argument("--warm-steps", type=int, default=None,
-                    help="with --rollout: single-step steps (batch 64, peak LR 1e-3, the default's recipe) before "
-                         "the rollout phase; default 3000, 0 = rollout loss from the first step (README Training)")
+                    help=f"with --rollout: single-step steps (batch 64, peak LR 1e-3, the default's recipe) before "
+                         f"the rollout phase; default {DEFAULT_STEPS}, 0 = rollout loss from the first step (README Training)")
     ap.add_argument("--no-sigreg", action="store_true", help="ablation: lambda = 0")
     ap.add_argument("--counterfactual", action="store_true",
                     help="also train on the dataset's counterfactual windows (not in the paper; see README)")
@@ -364,7 +369,7 @@ def parse_args(argv=None):
     ap.add_argument("--out", default="out", help="runs folder; the run goes to OUT/<name>")
     ap.add_argument("--name", default=None, help="run name: the run goes to OUT/NAME (default: from the model and flags)")
     ap.add_argument("--max-steps", type=int, default=None,
-                    help="optimizer steps (default 3000; --rollout: 500 after the warm start, 1000 with "
+                    help=f"optimizer steps (default {DEFAULT_STEPS}; --rollout: 500 after the warm start, 1000 with "
                          "--warm-steps 0; see the README's planning-vs-budget table)")
     ap.add_argument("--batch-size", type=int, default=None,
                     help="global batch, split across DDP ranks (default 64, rollout 32)")
@@ -458,10 +463,10 @@ if __name__ == "__main__":
     if args.warm_steps and args.init:
         sys.exit("error: --warm-steps and --init conflict: --init already starts from trained weights "
                  "(pass --warm-steps 0)")
-    warm = 0 if (not args.rollout or args.init) else (3000 if args.warm_steps is None else args.warm_steps)
+    warm = 0 if (not args.rollout or args.init) else (DEFAULT_STEPS if args.warm_steps is None else args.warm_steps)
     cfg = dict(model=args.model, rollout=args.rollout, sigreg_weight=0.0 if args.no_sigreg else args.sigreg_weight,
                batch_size=args.batch_size,
-               max_steps=args.max_steps or ((500 if warm else 1000) if args.rollout else 3000),
+               max_steps=args.max_steps or ((500 if warm else 1000) if args.rollout else DEFAULT_STEPS),
                lr=args.lr or (3e-4 if warm else 1e-3 * math.sqrt(args.batch_size / 64)), warmup_steps=args.warmup_steps,
                weight_decay=args.weight_decay, grad_clip=args.grad_clip, seed=args.seed,
                sigreg_directions=args.sigreg_directions, counterfactual=args.counterfactual,

@@ -109,18 +109,38 @@ def test_changed_knobs_are_refused(tmp_path):
     assert r.returncode == 0 and not any("--plain-rollout" in c for c in calls)
 
 
-def test_recipe_knobs_pin_the_results_and_are_refused_when_changed(tmp_path):
-    # By default the script keeps the Results' recipe (24 maps, 4500 single-step steps), whatever
-    # data.py and train.py default to now; TRAIN_MAPS / STEPS run it on another recipe.
+def test_recipe_knobs_default_to_the_defaults_and_are_refused_when_changed(tmp_path):
+    # By default the script runs today's recipe: data.py's number of training maps and train.py's
+    # single-step steps, read here from the code itself (so that a new default cannot leave the
+    # script on an old recipe, as happened in the fifteenth session), on train.py's default data
+    # folder. TRAIN_MAPS / STEPS run it on another recipe, in its own data folder.
+    import train
+    from data import DataConfig
+    maps, steps = DataConfig().train_maps, train.DEFAULT_STEPS
+    assert (maps, steps) == (72, 3000)                   # the values the README's Results name
     out = tmp_path / "repro"
     r, calls = run_script(tmp_path, out)
+    assert r.returncode == 0, r.stderr
+    assert calls[0][:5] == ["data.py", "--out", "data/toy", "--train-maps", str(maps)]
+    assert all(flag(c, "--data") == "data/toy" for c in calls if c[0] == "train.py")
+    assert flag(next(c for c in calls if flag(c, "--name") == "ad-e2e-jepa-s0"), "--max-steps") == str(steps)
+    r, calls = run_script(tmp_path, out, TRAIN_MAPS="24", STEPS="4500")
+    assert r.returncode != 0 and "TRAIN_MAPS=24 STEPS=4500" in r.stderr and calls == []
+    r, calls = run_script(tmp_path, tmp_path / "repro24", TRAIN_MAPS="24", STEPS="4500")
     assert r.returncode == 0, r.stderr
     assert calls[0][:5] == ["data.py", "--out", "data/toy-24", "--train-maps", "24"]
     assert all(flag(c, "--data") == "data/toy-24" for c in calls if c[0] == "train.py")
     assert flag(next(c for c in calls if flag(c, "--name") == "ad-e2e-jepa-s0"), "--max-steps") == "4500"
-    r, calls = run_script(tmp_path, out, TRAIN_MAPS="72", STEPS="3000")
-    assert r.returncode != 0 and "TRAIN_MAPS=72 STEPS=3000" in r.stderr and calls == []
-    r, calls = run_script(tmp_path, tmp_path / "repro72", TRAIN_MAPS="72", STEPS="3000")
+
+
+def test_a_folder_from_before_the_recipe_knobs_is_the_24_map_recipe(tmp_path):
+    # Folders made when TRAIN_MAPS / STEPS were not recorded (out/repro, the 24-map Results) hold
+    # the 24-map, 4500-step recipe: they resume with those knobs and refuse today's defaults.
+    out = tmp_path / "repro"
+    out.mkdir()
+    (out / "knobs").write_text("BASE_STEPS=300 PLAN_DENSE=20 SWEEP_SCENES=25\n")
+    r, calls = run_script(tmp_path, out)
+    assert r.returncode != 0 and "TRAIN_MAPS=24 STEPS=4500" in r.stderr and calls == []
+    r, calls = run_script(tmp_path, out, TRAIN_MAPS="24", STEPS="4500")
     assert r.returncode == 0, r.stderr
-    assert calls[0][:5] == ["data.py", "--out", "data/toy-72", "--train-maps", "72"]
-    assert flag(next(c for c in calls if flag(c, "--name") == "ad-e2e-jepa-s0"), "--max-steps") == "3000"
+    assert calls[0][:3] == ["data.py", "--out", "data/toy-24"]
