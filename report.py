@@ -14,7 +14,8 @@ say exactly what the runs measured. The folder layout it reads is reproduce.sh's
   <out>/ad-e2e-jepa-rollout-s<seed>/     ckpt.pt (its history holds every evaluation) and
   <out>/ad-e2e-jepa-nosigreg-s<seed>/    plan_vocab256_test.json (the whole test split)
   <out>/ad-e2e-jepa-s0/plan_vocab256_test<n>.json   the default model on the matched rows' n scenes
-  <out>/ad-e2e-jepa-sweep-s0/plan_vocab<N>_test.json   the candidate sweep
+  <out>/ad-e2e-jepa-rollout-sweep-s0/plan_vocab<N>_test.json   the candidate sweep (the rollout model;
+                                                 ad-e2e-jepa-sweep-s0: the single-step model's, older passes)
   <out>/transfer_{pretrained,random}/transfer.json     Table 3
   <out>/bench.json                                     the speed table
 
@@ -166,16 +167,22 @@ def report(out):
                          "rank corr.", "plan s / scene"], rows), ""]
 
     # --- Table 1, lower part: more candidates ------------------------------------------------------
-    rows, res["sweep"] = [], {}
-    for path in sorted(glob.glob(os.path.join(out, "ad-e2e-jepa-sweep-s0", "plan_vocab*_test.json")),
-                       key=lambda p: int(re.search(r"vocab(\d+)", p).group(1))):
-        p = load(path, missing)
-        res["sweep"][p["vocab"]] = p
-        rows.append([p["vocab"], f"{p['epdms']:.1f}", f"{p['epdms_dagger']:.1f}", f"{p['fde']:.2f}",
-                     f"{p['hit1']:.0f} / {p['hit5']:.0f}", f"{p['time_s']:.2f}", f"{p['baselines']['pose oracle']['fde']:.2f}"])
-    if rows:
-        md += [f"## More candidates, the default model (seed 0, {p['scenes']} test scenes)\n",
-               md_table(["N", "EPDMS", "EPDMS†", "FDE (m)", "hit@1/5 (%)", "s / scene", "pose oracle FDE (m)"], rows), ""]
+    # The rollout model's sweep (what reproduce.sh runs); the single-step model's where an earlier
+    # pass made it (reproduce.sh swept that model until the sixteenth session).
+    for folder, key, model in (("ad-e2e-jepa-rollout-sweep-s0", "sweep", "the `--rollout` model"),
+                               ("ad-e2e-jepa-sweep-s0", "sweep_single_step", "the single-step model")):
+        rows, res[key] = [], {}
+        for path in sorted(glob.glob(os.path.join(out, folder, "plan_vocab*_test.json")),
+                           key=lambda p: int(re.search(r"vocab(\d+)", p).group(1))):
+            p = load(path, missing)
+            res[key][p["vocab"]] = p
+            rows.append([p["vocab"], f"{p['epdms']:.1f}", f"{p['epdms_dagger']:.1f}", f"{p['fde']:.2f}",
+                         f"{p['hit1']:.0f} / {p['hit5']:.0f}", f"{p['time_s']:.2f}", f"{p['baselines']['pose oracle']['fde']:.2f}"])
+        if key == "sweep" and not rows:                # reproduce.sh's sweep: its first plan is missing
+            missing.append(os.path.join(out, folder, "plan_vocab256_test.json"))
+        if rows:
+            md += [f"## More candidates, {model} (seed 0, {p['scenes']} test scenes)\n",
+                   md_table(["N", "EPDMS", "EPDMS†", "FDE (m)", "hit@1/5 (%)", "s / scene", "pose oracle FDE (m)"], rows), ""]
 
     # --- Table 3: imitation learning on the frozen encoder ---------------------------------------
     rows, res["transfer"] = [], {}

@@ -107,10 +107,12 @@ done
 # training wall time as one 300-step dense run).
 once "$OUT/ad-e2e-jepa-s0/plan_vocab256_test$PLAN_DENSE.json" \
   python plan.py "${PLAN[@]}" --ckpt "$OUT/ad-e2e-jepa-s0/ckpt.pt" --vocab 256 --scenes "$PLAN_DENSE" --perfect-scenes 5
-# Table 1, lower part: more candidates for the default model (seed 0), on SWEEP_SCENES scenes.
+# Table 1, lower part: more candidates for the rollout model (seed 0), on SWEEP_SCENES scenes, as the
+# paper sweeps its + rollout model (passes before the sixteenth session swept the single-step
+# model into ad-e2e-jepa-sweep-s0; report.py shows that sweep too where it exists).
 for n in 256 512 1024 2048 4096 8192; do
-  once "$OUT/ad-e2e-jepa-sweep-s0/plan_vocab${n}_test.json" \
-    python plan.py "${PLAN[@]}" --ckpt "$OUT/ad-e2e-jepa-s0/ckpt.pt" --vocab "$n" --scenes "$SWEEP_SCENES" --perfect-scenes 0
+  once "$OUT/ad-e2e-jepa-rollout-sweep-s0/plan_vocab${n}_test.json" \
+    python plan.py "${PLAN[@]}" --ckpt "$OUT/ad-e2e-jepa-rollout-s0/ckpt.pt" --vocab "$n" --scenes "$SWEEP_SCENES" --perfect-scenes 0
 done
 # Table 3: transfer, both arms, SEEDS seeds each (rerun if an earlier pass used another SEEDS).
 for arm in pretrained random; do

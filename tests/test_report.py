@@ -31,7 +31,8 @@ def test_main_rows_are_mean_and_std_over_seeds_and_sweep_is_ordered_by_n(tmp_pat
     write(f"{out}/ad-e2e-jepa-rollout-s0/train.json", {"final": {"step": 321, "val_loss": 0.5, "eff_rank": 30.0, "dim": 32},
                                                              "config": {"max_steps": 321}})
     for n in (2048, 256, 1024):                       # glob order is not numeric order
-        write(f"{out}/ad-e2e-jepa-sweep-s0/plan_vocab{n}_test.json", fake_plan(n / 100, vocab=n, scenes=25))
+        write(f"{out}/ad-e2e-jepa-rollout-sweep-s0/plan_vocab{n}_test.json", fake_plan(n / 100, vocab=n, scenes=25))
+    write(f"{out}/ad-e2e-jepa-sweep-s0/plan_vocab512_test.json", fake_plan(7.0, vocab=512, scenes=25))
     res, md = R.report(out)
     m, sd, n = res["table1"]["ad-e2e-jepa"]["epdms"]
     assert n == 3 and np.isclose(m, np.mean([50, 60, 61])) and np.isclose(sd, np.std([50, 60, 61]))
@@ -42,8 +43,16 @@ def test_main_rows_are_mean_and_std_over_seeds_and_sweep_is_ordered_by_n(tmp_pat
     assert "| AD-E2E-JEPA (`train.py`: ? single-step steps) | 3 |" in md
     assert any(p.endswith("ad-e2e-jepa-s0/train.json") for p in res["missing"])
     assert list(res["sweep"]) == [256, 1024, 2048]
+    # the single-step model's sweep of older passes is its own table, not mixed into the rollout model's
+    assert list(res["sweep_single_step"]) == [512]
+    assert "## More candidates, the `--rollout` model (seed 0, 25 test scenes)" in md
+    assert "## More candidates, the single-step model (seed 0, 25 test scenes)" in md
     # runs that reproduce.sh makes but this folder lacks are listed, not skipped silently
     assert any(p.endswith("bench.json") for p in res["missing"]) and "## Missing" in md
+    assert not any("sweep" in p for p in res["missing"])
+    os.makedirs(tmp_path / "empty")
+    res, md = R.report(str(tmp_path / "empty"))                    # a folder with no sweep at all
+    assert any(p.endswith("ad-e2e-jepa-rollout-sweep-s0/plan_vocab256_test.json") for p in res["missing"])
 
 
 def test_cli_refuses_a_folder_that_does_not_exist(tmp_path, script_error):
