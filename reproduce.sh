@@ -1,27 +1,27 @@
 #!/usr/bin/env bash
 # Reproduce the paper's tables on the toy world: every row trained, planned at 256 candidates,
-# the default model swept over 512..8192 candidates, both transfer arms, the benchmark, and one
+# the rollout model swept over 512..8192 candidates, both transfer arms, the benchmark, and one
 # results file (results/results.md + results/results.json) built from the runs' JSON outputs.
 #
 #   bash reproduce.sh              # SEEDS=3 by default; SEEDS=1 bash reproduce.sh for a quick pass
 #
-# Two kinds of rows, because the dense variants cost ~2.8 s per training step on 2 CPU cores
-# (18x ours) and ~22 s per planned scene (47x ours):
+# Two kinds of rows, because the dense variants cost ~1.9-2.2 s per training step on 2 CPU cores
+# (10-12x ours) and ~17-20 s per planned scene (~30-40x ours):
 #  - the MATCHED comparison (claims 1-2): lewm, dino-wm, jepa-wm and ad-e2e-jepa with the same
 #    data and the same samples seen (BASE_STEPS x 64), seed 0, planned on the same PLAN_DENSE
 #    evenly spaced test scenes;
 #  - the MAIN rows (claims 3, 6): ad-e2e-jepa at its defaults, + rollout, and without SIGReg
 #    (500 steps: the collapse claim 6 is about shows within them), SEEDS seeds each, planned on
 #    the whole test split.
-# Wall time on 2 CPU cores, measured (SEEDS=1, one run from a fresh clone, the dataset already
-# built; its build adds ~3 min): matched rows 52.5 min (the three dense-ish baselines' training
-# dominates); the main rows of one seed 53.6 min (training 26 min, three 660-scene plans ~9 min
-# each); the default on the matched scenes 0.5 min; candidate sweep 14.8 min; transfer 6 min;
-# bench 3.3 min; total 129 min + 0.5. SEEDS=3 adds two more seeds of the main rows (measured:
-# 77 min for seeds 1-2 by rerunning this script with SEEDS=3 over the SEEDS=1 folder, on a
-# quieter host) and of the transfer arms (~13 min): ~3.7 h in all from scratch.
+# Wall time on 2 CPU cores, the default recipe (72 maps, 3000 + 500 steps), summed from the
+# measured parts of the pass the README's Results come from (README "How these numbers were
+# made"): the build ~6 min (generation, vocabulary, encoding the frames once); matched rows
+# 44 min (the three baselines' training dominates); the main rows ~40 min a seed (training
+# 18-21 min, three 660-scene plans ~7 min each); the default on the matched scenes 0.4 min;
+# candidate sweep 15.5 min; transfer 2.6 + 5 min a seed (random, pretrained arm); bench
+# 3.5 min. SEEDS=1: ~2 h; SEEDS=3: ~3.5 h.
 #
-# Resumable: the ~3.7 h of SEEDS=3 rarely fit one sitting, so rerunning the script after an
+# Resumable: the ~3.5 h of SEEDS=3 rarely fit one sitting, so rerunning the script after an
 # interruption (Ctrl-C, a crash, a closed laptop) picks up where it stopped. A step whose output
 # exists is skipped (a training run's train.json, a plan's or transfer's JSON, all written
 # atomically and last, so their presence means the step finished); a training run that has a
