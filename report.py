@@ -169,8 +169,8 @@ def report(out):
     # --- Table 1, lower part: more candidates ------------------------------------------------------
     # The rollout model's sweep (what reproduce.sh runs); the single-step model's where an earlier
     # pass made it (reproduce.sh swept that model until the sixteenth session).
-    for folder, key, model in (("ad-e2e-jepa-rollout-sweep-s0", "sweep", "the `--rollout` model"),
-                               ("ad-e2e-jepa-sweep-s0", "sweep_single_step", "the single-step model")):
+    for folder, key, model, required in (("ad-e2e-jepa-rollout-sweep-s0", "sweep", "the `--rollout` model", True),
+                                         ("ad-e2e-jepa-sweep-s0", "sweep_single_step", "the single-step model", False)):
         rows, res[key] = [], {}
         for path in sorted(glob.glob(os.path.join(out, folder, "plan_vocab*_test.json")),
                            key=lambda p: int(re.search(r"vocab(\d+)", p).group(1))):
@@ -178,7 +178,7 @@ def report(out):
             res[key][p["vocab"]] = p
             rows.append([p["vocab"], f"{p['epdms']:.1f}", f"{p['epdms_dagger']:.1f}", f"{p['fde']:.2f}",
                          f"{p['hit1']:.0f} / {p['hit5']:.0f}", f"{p['time_s']:.2f}", f"{p['baselines']['pose oracle']['fde']:.2f}"])
-        if key == "sweep" and not rows:                # reproduce.sh's sweep: its first plan is missing
+        if required and not rows:                      # reproduce.sh's sweep: its first plan is missing
             missing.append(os.path.join(out, folder, "plan_vocab256_test.json"))
         if rows:
             md += [f"## More candidates, {model} (seed 0, {p['scenes']} test scenes)\n",

@@ -40,13 +40,13 @@ OUT=${OUT:-out/repro}
 # defaults (72 and 3000, tested), the recipe of the README's Results.
 # TRAIN_MAPS=24 STEPS=4500 bash reproduce.sh (into another OUT) is the recipe that was the default
 # until the fifteenth session, whose tables are kept in docs/results-maps24.md.
-TRAIN_MAPS=${TRAIN_MAPS:-72}
+DEFAULT_TRAIN_MAPS=72
+TRAIN_MAPS=${TRAIN_MAPS:-$DEFAULT_TRAIN_MAPS}
 STEPS=${STEPS:-3000}
 # Its own data folder per recipe (data.py rebuilds a folder whose settings differ, so pointing
-# this at another recipe's folder would overwrite it); the default recipe's is train.py's default
-# data/toy, so that the quick start's build is reused.
-DATA=data/toy-$TRAIN_MAPS
-[[ "$TRAIN_MAPS" == 72 ]] && DATA=data/toy
+# this at another recipe's folder would overwrite it); the default maps' folder is train.py's
+# default data/toy, so that the quick start's build is reused.
+if [[ "$TRAIN_MAPS" == "$DEFAULT_TRAIN_MAPS" ]]; then DATA=data/toy; else DATA=data/toy-$TRAIN_MAPS; fi
 mkdir -p "$OUT" results "$(dirname "$DATA")"
 # The README's Results were planned with the plain rollout (model.rollout), before plan.py's
 # default became the cached plan_rollout (same numbers up to bf16 rounding, ~1.4x faster): keep
