@@ -156,8 +156,12 @@ class SIGReg(torch.nn.Module):
         w = self.weights.to(device=z.device, dtype=dtype)  # (K,)
         phi = self.phi.to(device=z.device, dtype=dtype)  # (K,)
 
-        # Projections x_{l,b,m} = <z_{l,b}, u^(m)>, then the arguments t_k * x.
-        x = z @ directions  # (L, B, M)
+        # Projections x_{l,b,m} = <z_{l,b}, u^(m)>, then the arguments t_k * x. In float32 also
+        # inside a training step under torch.autocast (train.py's bf16 on GPUs): autocast would
+        # run this matmul in bf16 and hand a rounded x (3 significant digits) to the trig sums.
+        # (Everything after it is elementwise or a sum, which autocast leaves in float32.)
+        with torch.autocast(z.device.type, enabled=False):
+            x = z @ directions  # (L, B, M)
         # Sums over the batch of cos(t x) and sin(t x): the ECF's real and imaginary parts
         # before dividing by N. Stacked so that DDP needs a single collective.
         sums = _TrigSums.apply(x, t)  # (2, L, M, K) == trig_sums_reference(x, t)

@@ -105,6 +105,21 @@ def test_input_checks_and_dtypes():
     assert out.dtype == torch.float32 and out.dim() == 0
 
 
+def test_autocast_does_not_lower_its_precision():
+    # Inside a bf16 autocast region (train.py's GPU training step) the value and the gradient
+    # must be the float32 ones: autocast would otherwise run the projection matmul in bf16
+    # (a ~4e-4 relative change of the value here, measured before the fix).
+    z = (1.5 * torch.randn(40, 64, 32, generator=torch.Generator().manual_seed(0))).requires_grad_()
+    out32 = SIGReg(num_directions=256)(z, generator=torch.Generator().manual_seed(1))
+    (g32,) = torch.autograd.grad(out32, z)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out_ac = SIGReg(num_directions=256)(z, generator=torch.Generator().manual_seed(1))
+    (g_ac,) = torch.autograd.grad(out_ac, z)
+    assert out_ac.dtype == torch.float32
+    torch.testing.assert_close(out_ac, out32, rtol=1e-6, atol=0)
+    torch.testing.assert_close(g_ac, g32, rtol=1e-5, atol=1e-9)
+
+
 def test_sgd_pulls_scale_toward_one():
     # Embeddings with std 3; a learnable scale should shrink them to std ~1 (measured: 0.99
     # after 10 steps at lr 1e-3, loss 67 -> ~1.1, the Gaussian floor).
