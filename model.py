@@ -179,9 +179,27 @@ class Attention(nn.Module):
                  shares (a KV cache), put before x's own; keep: a list that receives x's (k, v);
           n_q:   only x's last n_q tokens produce outputs (B, n_q, D); all of x still gives keys."""
         B, L, D = x.shape  # batch, tokens, width
-        q, k, v = self.qkv(x).view(B, L, 3, self.heads, D // self.heads).permute(2, 0, 3, 1, 4)  # each (B, heads, L, hd)
-        if rope is not None:
-            q, k = rotate(q, *rope), rotate(k, *rope)  # rope = (C, S, perm) tables
+        H, hd = self.heads, D // self.heads
+        if rope is not None and not torch.is_grad_enabled():
+            # Inference (the planner). RoPE's gather q[..., perm] was the costliest single op of a
+            # rollout on CPU (~20 % of it; bench.py --profile). But q[..., perm] = (P W_q) x + P b_q
+            # is itself linear in x: fold the pair swap P into the weights, and one matmul gives
+            # q, k, v and their swapped copies. The swapped copies are the same dot products as
+            # q's own entries, so the output is the gather path's (bit-equal here in fp32 and bf16;
+            # tested to float64 rounding). It costs 2 D^2 more FLOPs per token; not counted in
+            # predictor_flops, which counts the model's math. Training keeps the gather: the
+            # fold would sum W_q's gradient in another order and change trained weights' bits.
+            C, S, perm = rope
+            rows = torch.arange(2 * D, device=x.device).view(2, H, hd)[:, :, perm].flatten()  # q, k rows, pairs swapped
+            w, b = self.qkv.weight, self.qkv.bias  # (3D, D), (3D,)
+            qkv = F.linear(x, torch.cat([w, w[rows]]), torch.cat([b, b[rows]]))  # (B, L, 5D)
+            q, k, v, q_sw, k_sw = qkv.view(B, L, 5, H, hd).permute(2, 0, 3, 1, 4)  # each (B, heads, L, hd)
+            C, S = C.to(q.dtype), S.to(q.dtype)
+            q, k = q * C + q_sw * S, k * C + k_sw * S  # = rotate(q, *rope), rotate(k, *rope)
+        else:
+            q, k, v = self.qkv(x).view(B, L, 3, H, hd).permute(2, 0, 3, 1, 4)  # each (B, heads, L, hd)
+            if rope is not None:
+                q, k = rotate(q, *rope), rotate(k, *rope)  # rope = (C, S, perm) tables
         if keep is not None:
             keep.append((k, v))
         if prefix is not None:

@@ -74,7 +74,7 @@ def scene_frames(ds, i):
 
 
 @torch.no_grad()
-def plan_costs(model, frames, a_hist, cand_poses, batch=256, plain=False):
+def plan_costs(model, frames, a_hist, cand_poses, batch=512, plain=False):
     """Eq. 13 for every candidate of one scene.
     frames: (K+2, H, W, 3) uint8 -- the K+1 context frames then the goal frame I_{t+F}
     a_hist: (K, 3) logged actions a_{t-K..t-1}; cand_poses: (N, F, 3). Returns costs (N,).
@@ -208,8 +208,9 @@ def parse_args(argv=None):
     ap.add_argument("--scenes", type=int, default=0, help="evaluate N evenly spaced scenes (0 = all)")
     ap.add_argument("--perfect-scenes", type=int, default=50,
                     help="scenes for the perfect-world-model row (it renders N views per scene; 0 = skip)")
-    ap.add_argument("--batch", type=int, default=256,
-                    help="candidates per rollout batch (256 keeps the activations in cache on a CPU)")
+    ap.add_argument("--batch", type=int, default=512,
+                    help="candidates per rollout call (512: the 256 candidates and the ground truth in one "
+                         "call; a second call for the one left over cost ~8%% of a scene on 2 CPU cores)")
     ap.add_argument("--device", default="auto", help="auto | cpu | cuda | mps")
     ap.add_argument("--viz", type=int, default=0, help="write K Figure-4 style PNGs")
     ap.add_argument("--json", default=None, help="results path (default <run dir>/plan_vocab<N>_<split>.json)")
@@ -231,6 +232,8 @@ def parse_args(argv=None):
 
 if __name__ == "__main__":
     args = parse_args()
+    if args.batch < 1:
+        sys.exit(f"error: --batch {args.batch}: the candidates per rollout call must be a positive integer")
     device = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     try:
         ckpt_path = args.ckpt or find_latest_ckpt()
@@ -251,9 +254,10 @@ if __name__ == "__main__":
     variant = model.cfg.variant
     if args.compile:
         # The predictor is called 8 times per scene on (B, K+1, h, w, d) windows, B = --batch and
-        # the remainder of the N+1 candidates (256 and 1 at N = 256): two shapes, and with
-        # plan_rollout four call signatures each (n_shared = 3, 2, 1, 0; --plain-rollout: one), so
-        # 8 graphs, compiled on the first scene, then reused (and kept in inductor's disk cache).
+        # the remainder of the N+1 candidates (at most two shapes: 257 at N = 256 with the default
+        # --batch 512, 512 and 1 at N = 512), and with plan_rollout four call signatures each
+        # (n_shared = 3, 2, 1, 0; --plain-rollout: one): up to 8 graphs, compiled on the first
+        # scene, then reused (and kept in inductor's disk cache).
         # Dynamo gives up on a function after recompile_limit graphs (8), so it is raised.
         # At the toy's width (128) the matmuls are small and the elementwise work between them
         # (LayerNorm, AdaLN modulation, RoPE, GELU, residual gates) dominates the time; the

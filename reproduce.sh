@@ -48,14 +48,16 @@ STEPS=${STEPS:-3000}
 # default data/toy, so that the quick start's build is reused.
 if [[ "$TRAIN_MAPS" == "$DEFAULT_TRAIN_MAPS" ]]; then DATA=data/toy; else DATA=data/toy-$TRAIN_MAPS; fi
 mkdir -p "$OUT" results "$(dirname "$DATA")"
-# The README's Results were planned with the plain rollout (model.rollout), before plan.py's
-# default became the cached plan_rollout (same numbers up to bf16 rounding, ~1.4x faster): keep
-# it, so that this script regenerates those numbers bit for bit. PLAN="" bash reproduce.sh (into
-# a new OUT) plans with plan.py's default instead.
-read -r -a PLAN <<< "${PLAN---plain-rollout}"
+# The README's Results were planned with the plain rollout (model.rollout) in calls of 256
+# candidates, before plan.py's defaults became the cached plan_rollout and calls of 512 (the same
+# numbers up to bf16 rounding, which depends on the call's shape; 1.28x faster together here): keep
+# them, so that this script regenerates those numbers bit for bit. PLAN="" bash reproduce.sh
+# (into a new OUT) plans with plan.py's defaults instead.
+PLAN_RESULTS="--plain-rollout --batch 256"
+read -r -a PLAN <<< "${PLAN-$PLAN_RESULTS}"
 # The knobs are part of what $OUT holds: reusing it with other values would mix two experiments.
 knobs="BASE_STEPS=$BASE_STEPS PLAN_DENSE=$PLAN_DENSE SWEEP_SCENES=$SWEEP_SCENES"
-[[ "${PLAN[*]-}" == "--plain-rollout" ]] || knobs="$knobs PLAN=${PLAN[*]-}"   # recorded when not the default
+[[ "${PLAN[*]-}" == "$PLAN_RESULTS" ]] || knobs="$knobs PLAN=${PLAN[*]-}"   # recorded when not the default
 knobs="$knobs TRAIN_MAPS=$TRAIN_MAPS STEPS=$STEPS"
 if [[ -f "$OUT/knobs" ]]; then
   was=$(cat "$OUT/knobs")

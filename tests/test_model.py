@@ -111,6 +111,21 @@ def test_adaln_broadcast_on_non_square_grid():
     assert torch.equal(modulate(x, sh_a, sc_a), x * (1 + sc_a) + sh_a)
 
 
+@pytest.mark.parametrize("variant", ["ad-e2e-jepa", "jepa-wm"])
+def test_inference_rope_fold_equals_the_gather(variant):
+    # Attention without autograd takes RoPE's swapped copies q[..., perm], k[..., perm] from extra
+    # rows of the qkv matmul instead of gathering them (model.py). The same numbers, up to rounding:
+    m = tiny(variant, pred_depth=2, adaln_init="small").eval().double()
+    z, a = latents(m, B=3, T=4)
+    z, a = z.double(), a.double()
+    with torch.enable_grad():
+        gather = m.predict(z, a)
+    with torch.no_grad():
+        fold = m.predict(z, a)
+    torch.testing.assert_close(fold, gather.detach(), rtol=1e-12, atol=1e-12)
+    assert not torch.equal(gather.detach(), m.predict(z, a.flip(1)).detach())  # the check can fail
+
+
 def test_rope_is_a_relative_rotation():
     g = torch.Generator().manual_seed(0)
     hd, L = 32, 6
@@ -209,14 +224,25 @@ def test_predictor_flops_match_torch_counter():
             m.predict(z, a)
         assert counter.get_total_flops() == m.predictor_flops(2, 3), variant
         # the planner's calls (a shared prefix at batch 1, the last frame only) and a whole plan_rollout
+        c, rope = m.cfg, variant != "dino-wm"  # dino-wm's ViT predictor has no RoPE
+        n = c.latent_grid[0] * c.latent_grid[1]
+
+        def fold(batch, T, n_shared):  # see below
+            return rope * c.pred_depth * 2 * (2 * c.pred_dim) * c.pred_dim * (n_shared + batch * (T - n_shared)) * n
         for n_shared, last_only in ((1, False), (0, True), (2, True)):
-            with torch.no_grad(), sdpa_kernel(SDPBackend.MATH), FlopCounterMode(display=False) as counter:
+            with sdpa_kernel(SDPBackend.MATH), FlopCounterMode(display=False) as counter:
                 m.predict(z, a, n_shared, last_only)
             assert counter.get_total_flops() == m.predictor_flops(2, 3, n_shared, last_only), (variant, n_shared)
+            # Without autograd, Attention folds RoPE's pair swap into the qkv matmul: 2P more output
+            # rows for every token that enters a block (the shared frames once, the rows' own frames
+            # per row), work that predictor_flops leaves out as it leaves out RoPE's elementwise work.
+            with torch.no_grad(), sdpa_kernel(SDPBackend.MATH), FlopCounterMode(display=False) as counter:
+                m.predict(z, a, n_shared, last_only)
+            assert counter.get_total_flops() == m.predictor_flops(2, 3, n_shared, last_only) + fold(2, 3, n_shared)
         zc, ac = latents(m, B=1, T=4)
         with sdpa_kernel(SDPBackend.MATH), FlopCounterMode(display=False) as counter:
-            m.plan_rollout(zc, ac[:, :3], torch.randn(3, 6, 3))
-        assert counter.get_total_flops() == m.plan_rollout_flops(3, 6), variant
+            m.plan_rollout(zc, ac[:, :3], torch.randn(3, 6, 3))  # no_grad inside: folded
+        assert counter.get_total_flops() == m.plan_rollout_flops(3, 6) + sum(fold(3, 4, max(0, 4 - j)) for j in range(1, 7))
 
 
 def test_rollout_windows_and_batched_equals_loop():

@@ -104,6 +104,7 @@ def test_plan_script_end_to_end(tiny_data, tiny_ckpt, tmp_path, script_error):
                        env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert r.returncode == 0 and "mean |argmin s - 1|: learned" in r.stdout, r.stderr[-2000:]
     for bad, msg in ((["--vocab", "100000"], "larger than the vocabulary"), (["--vocab", "0"], "positive integer"),
+                     (["--batch", "0"], "--batch 0"),
                      (["--ckpt", str(tmp_path / "none.pt")], "does not exist")):
         err = script_error("plan.py", "--ckpt", tiny_ckpt, "--data", tiny_data, *bad)
         assert msg in err, (bad, err)

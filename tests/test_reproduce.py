@@ -63,8 +63,9 @@ def test_fresh_run_order_and_dependencies(tmp_path):
         for run in ("ad-e2e-jepa", "ad-e2e-jepa-rollout", "ad-e2e-jepa-nosigreg"):
             assert names[f"{run}-s{s}"] == str(s)
     assert all(flag(c, "--seeds") == "2" for c in calls if c[0] == "transfer.py")
-    # the README's Results were planned with the plain rollout: every plan regenerates them so
-    assert all("--plain-rollout" in c for c in calls if c[0] == "plan.py")
+    # the README's Results were planned with the plain rollout in calls of 256 candidates: every
+    # plan regenerates them so
+    assert all("--plain-rollout" in c and flag(c, "--batch") == "256" for c in calls if c[0] == "plan.py")
 
 
 def test_rerun_skips_finished_and_resumes_interrupted(tmp_path):
