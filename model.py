@@ -186,8 +186,8 @@ class Attention(nn.Module):
             # is itself linear in x: fold the pair swap P into the weights, and one matmul gives
             # q, k, v and their swapped copies. The swapped copies are the same dot products as
             # q's own entries, so the output is the gather path's (bit-equal here in fp32 and bf16;
-            # tested to float64 rounding). It costs 2 D^2 more FLOPs per token; not counted in
-            # predictor_flops, which counts the model's math. Training keeps the gather: the
+            # tested to float64 rounding). The 2D extra output rows cost 4 D^2 more FLOPs per token,
+            # not counted in predictor_flops, which counts the model's math. Training keeps the gather: the
             # fold would sum W_q's gradient in another order and change trained weights' bits.
             C, S, perm = rope
             rows = torch.arange(2 * D, device=x.device).view(2, H, hd)[:, :, perm].flatten()  # q, k rows, pairs swapped
