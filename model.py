@@ -141,9 +141,11 @@ def apply_rope(x, cos, sin):
     return rotate(x, *rope_tables(cos, sin, x.shape[-1]))
 
 
-def rotate(x, C, S, perm):
-    """rope(x) = x * C + x[..., perm] * S with the precomputed tables of rope_tables."""
-    return x * C.to(x.dtype) + x[..., perm] * S.to(x.dtype)
+def rotate(x, C, S, perm, x_sw=None):
+    """rope(x) = x * C + x[..., perm] * S with the precomputed tables of rope_tables.
+    x_sw: x[..., perm] when the caller already has it (Attention's inference fold), else gathered."""
+    x_sw = x[..., perm] if x_sw is None else x_sw
+    return x * C.to(x.dtype) + x_sw * S.to(x.dtype)
 
 
 def rope_tables(cos, sin, head_dim):
@@ -189,13 +191,11 @@ class Attention(nn.Module):
             # tested to float64 rounding). The 2D extra output rows cost 4 D^2 more FLOPs per token,
             # not counted in predictor_flops, which counts the model's math. Training keeps the gather: the
             # fold would sum W_q's gradient in another order and change trained weights' bits.
-            C, S, perm = rope
-            rows = torch.arange(2 * D, device=x.device).view(2, H, hd)[:, :, perm].flatten()  # q, k rows, pairs swapped
+            rows = torch.arange(2 * D, device=x.device).view(2, H, hd)[:, :, rope[2]].flatten()  # q, k rows, pairs swapped
             w, b = self.qkv.weight, self.qkv.bias  # (3D, D), (3D,)
             qkv = F.linear(x, torch.cat([w, w[rows]]), torch.cat([b, b[rows]]))  # (B, L, 5D)
             q, k, v, q_sw, k_sw = qkv.view(B, L, 5, H, hd).permute(2, 0, 3, 1, 4)  # each (B, heads, L, hd)
-            C, S = C.to(q.dtype), S.to(q.dtype)
-            q, k = q * C + q_sw * S, k * C + k_sw * S  # = rotate(q, *rope), rotate(k, *rope)
+            q, k = rotate(q, *rope, x_sw=q_sw), rotate(k, *rope, x_sw=k_sw)
         else:
             q, k, v = self.qkv(x).view(B, L, 3, H, hd).permute(2, 0, 3, 1, 4)  # each (B, heads, L, hd)
             if rope is not None:

@@ -73,8 +73,13 @@ def scene_frames(ds, i):
     return ds.frames[ds.win[i, list(range(K + 1)) + [K + F]]]
 
 
+# Candidates per rollout call: the 256 candidates and the ground truth (the hit rate's) in one call;
+# a second call for the one left over cost ~8 % of a scene on 2 CPU cores (README Speed).
+BATCH = 512
+
+
 @torch.no_grad()
-def plan_costs(model, frames, a_hist, cand_poses, batch=512, plain=False):
+def plan_costs(model, frames, a_hist, cand_poses, batch=BATCH, plain=False):
     """Eq. 13 for every candidate of one scene.
     frames: (K+2, H, W, 3) uint8 -- the K+1 context frames then the goal frame I_{t+F}
     a_hist: (K, 3) logged actions a_{t-K..t-1}; cand_poses: (N, F, 3). Returns costs (N,).
@@ -208,9 +213,8 @@ def parse_args(argv=None):
     ap.add_argument("--scenes", type=int, default=0, help="evaluate N evenly spaced scenes (0 = all)")
     ap.add_argument("--perfect-scenes", type=int, default=50,
                     help="scenes for the perfect-world-model row (it renders N views per scene; 0 = skip)")
-    ap.add_argument("--batch", type=int, default=512,
-                    help="candidates per rollout call (512: the 256 candidates and the ground truth in one "
-                         "call; a second call for the one left over cost ~8%% of a scene on 2 CPU cores)")
+    ap.add_argument("--batch", type=int, default=BATCH,
+                    help=f"candidates per rollout call ({BATCH}: the 256 candidates and the ground truth in one call)")
     ap.add_argument("--device", default="auto", help="auto | cpu | cuda | mps")
     ap.add_argument("--viz", type=int, default=0, help="write K Figure-4 style PNGs")
     ap.add_argument("--json", default=None, help="results path (default <run dir>/plan_vocab<N>_<split>.json)")
