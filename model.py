@@ -164,6 +164,13 @@ def rope_tables(cos, sin, head_dim):
     return C, S, perm
 
 
+def tile_rope(C, S, perm, n):
+    """rope_tables' tables for n heads side by side, (L, n*head_dim) x2 and (n*head_dim,): rotate()
+    then turns every head of a token-major row (..., L, n*head_dim) at once."""
+    hd = C.shape[-1]
+    return C.repeat(1, n), S.repeat(1, n), (torch.arange(n, device=perm.device)[:, None] * hd + perm).flatten()
+
+
 # -----------------------------------------------------------------------------
 # Building blocks. Parameter names follow DINOv2 so that its checkpoints load into the encoder.
 
@@ -182,24 +189,31 @@ class Attention(nn.Module):
           n_q:   only x's last n_q tokens produce outputs (B, n_q, D); all of x still gives keys."""
         B, L, D = x.shape  # batch, tokens, width
         H, hd = self.heads, D // self.heads
-        if rope is not None and not torch.is_grad_enabled():
-            # Inference (the planner). RoPE's gather q[..., perm] was the costliest single op of a
-            # rollout on CPU (~20 % of it; bench.py --profile). But q[..., perm] = (P W_q) x + P b_q
-            # is itself linear in x: fold the pair swap P into the weights, and one matmul gives
-            # q, k, v and their swapped copies. The swapped copies are the same dot products as
-            # q's own entries, so the output is the gather path's (bit-equal here in fp32 and bf16;
-            # tested to float64 rounding). The 2D extra output rows cost 4 D^2 more FLOPs per token,
-            # not counted in predictor_flops, which counts the model's math. Training keeps the gather: the
-            # fold would sum W_q's gradient in another order and change trained weights' bits.
-            rows = torch.arange(2 * D, device=x.device).view(2, H, hd)[:, :, rope[2]].flatten()  # q, k rows, pairs swapped
-            w, b = self.qkv.weight, self.qkv.bias  # (3D, D), (3D,)
-            qkv = F.linear(x, torch.cat([w, w[rows]]), torch.cat([b, b[rows]]))  # (B, L, 5D)
-            q, k, v, q_sw, k_sw = qkv.view(B, L, 5, H, hd).permute(2, 0, 3, 1, 4)  # each (B, heads, L, hd)
-            q, k = rotate(q, *rope, x_sw=q_sw), rotate(k, *rope, x_sw=k_sw)
-        else:
+        if rope is None:
             q, k, v = self.qkv(x).view(B, L, 3, H, hd).permute(2, 0, 3, 1, 4)  # each (B, heads, L, hd)
-            if rope is not None:
-                q, k = rotate(q, *rope), rotate(k, *rope)  # rope = (C, S, perm) tables
+        else:
+            # RoPE on q and k together while they are still token-major, (B, L, 2D) rows of q | k: the
+            # same products as per head on (B, heads, L, hd) views (bit-equal), but over contiguous rows
+            # of 2D instead of strided rows of hd, which CPU elementwise kernels run ~1.8x faster.
+            C, S, perm = tile_rope(*rope, 2 * H)  # (L, 2D), (L, 2D), (2D,): the tables for 2H heads side by side
+            if torch.is_grad_enabled():
+                qkv = self.qkv(x)  # (B, L, 3D)
+                qk_sw = qkv[..., perm]  # (B, L, 2D): q | k with each rotation pair swapped
+            else:
+                # Inference (the planner). RoPE's gather was the costliest single op of a rollout on
+                # CPU (~20 % of it; bench.py --profile). But qk[..., perm] = (P W_qk) x + P b_qk is
+                # itself linear in x: fold the pair swap P into the weights, and one matmul gives q, k,
+                # v and their swapped copies. The swapped copies are the same dot products as q's own
+                # entries, so the output is the gather path's (bit-equal here in fp32 and bf16; tested
+                # to float64 rounding). The 2D extra output rows cost 4 D^2 more FLOPs per token, not
+                # counted in predictor_flops, which counts the model's math. Training keeps the gather:
+                # the fold would sum W_q's gradient in another order and change trained weights' bits.
+                w, b = self.qkv.weight, self.qkv.bias  # (3D, D), (3D,)
+                qkv = F.linear(x, torch.cat([w, w[perm]]), torch.cat([b, b[perm]]))  # (B, L, 5D): q, k, v, swapped q, k
+                qk_sw = qkv[..., 3 * D:]  # (B, L, 2D)
+            qk = rotate(qkv[..., :2 * D], C, S, perm, x_sw=qk_sw)  # (B, L, 2D)
+            q, k = qk.view(B, L, 2, H, hd).permute(2, 0, 3, 1, 4)  # each (B, heads, L, hd)
+            v = qkv[..., 2 * D:3 * D].view(B, L, H, hd).transpose(1, 2)  # (B, heads, L, hd)
         if keep is not None:
             keep.append((k, v))
         if prefix is not None:

@@ -12,8 +12,8 @@ from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from model import (SIZES, VARIANTS, ModelConfig, WorldModel, apply_rope, modulate,  # noqa: E402
-                   rope_angles)
+from model import (SIZES, VARIANTS, Attention, ModelConfig, WorldModel, apply_rope, modulate,  # noqa: E402
+                   rope_angles, rope_tables)
 
 
 def tiny(variant="ad-e2e-jepa", **kw):
@@ -124,6 +124,29 @@ def test_inference_rope_fold_equals_the_gather(variant):
         fold = m.predict(z, a)
     torch.testing.assert_close(fold, gather.detach(), rtol=1e-12, atol=1e-12)
     assert not torch.equal(gather.detach(), m.predict(z, a.flip(1)).detach())  # the check can fail
+
+
+def test_attention_rotates_every_head_of_q_and_k():
+    # Attention turns q and k while token-major, all heads at once (tile_rope's tables); the
+    # per-head reference: split q, k, v into heads, apply_rope to each, softmax(q k^T / sqrt(hd)) v.
+    g = torch.Generator().manual_seed(0)
+    B, L, D, H = 2, 16, 64, 4                                          # head dim 16: 12 rotated, 4 not
+    hd = D // H
+    att = Attention(D, H).double()
+    x = torch.randn(B, L, D, generator=g, dtype=torch.float64)
+    pos = torch.randint(0, 6, (L, 3), generator=g)
+    cos, sin = rope_angles(pos, hd)
+    mask = torch.rand(L, L, generator=g) < 0.7
+    mask |= torch.eye(L, dtype=torch.bool)                             # every row sees itself
+    q, k, v = att.qkv(x).view(B, L, 3, H, hd).permute(2, 0, 3, 1, 4)   # each (B, H, L, hd)
+    q, k = apply_rope(q, cos.double(), sin.double()), apply_rope(k, cos.double(), sin.double())
+    s = (q @ k.transpose(-1, -2) / hd ** 0.5).masked_fill(~mask, float("-inf"))
+    ref = att.proj((s.softmax(-1) @ v).transpose(1, 2).reshape(B, L, D))
+    rope = rope_tables(cos.double(), sin.double(), hd)
+    with torch.no_grad():                                              # the inference fold
+        torch.testing.assert_close(att(x, mask, rope), ref.detach(), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(att(x, mask, rope), ref, rtol=1e-12, atol=1e-12)   # the gather
+    assert not torch.allclose(att(x, mask, None), ref, atol=1e-3)      # the check can fail
 
 
 def test_rope_is_a_relative_rotation():
