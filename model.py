@@ -184,8 +184,9 @@ class Attention(nn.Module):
     def forward(self, x, mask=None, rope=None, prefix=None, keep=None, n_q=None):
         """x (B, L, D) -> (B, L, D). mask: rows for x's tokens, columns for every key (prefix + x).
         The three optional arguments serve the planner (AdaLNPredictor.forward with n_shared/last_only):
-          prefix (k, v), each (1, heads, Lp, hd): keys and values of Lp EARLIER tokens that every row
-                 shares (a KV cache), put before x's own; keep: a list that receives x's (k, v);
+          prefix (k, v), each (G, heads, Lp, hd): keys and values of Lp EARLIER tokens that every row of
+                 a group of B/G consecutive rows shares (a KV cache; G = 1: all rows), put before x's
+                 own; keep: a list that receives x's (k, v);
           n_q:   only x's last n_q tokens produce outputs (B, n_q, D); all of x still gives keys."""
         B, L, D = x.shape  # batch, tokens, width
         H, hd = self.heads, D // self.heads
@@ -216,9 +217,11 @@ class Attention(nn.Module):
             v = qkv[..., 2 * D:3 * D].view(B, L, H, hd).transpose(1, 2)  # (B, heads, L, hd)
         if keep is not None:
             keep.append((k, v))
-        if prefix is not None:
-            k = torch.cat([prefix[0].expand(B, -1, -1, -1), k], dim=2)  # (B, heads, Lp+L, hd)
-            v = torch.cat([prefix[1].expand(B, -1, -1, -1), v], dim=2)
+        if prefix is not None:  # group g's cached keys and values serve its B/G rows (views, no copy)
+            G = prefix[0].shape[0]
+            pk, pv = (p[:, None].expand(G, B // G, *p.shape[1:]).flatten(0, 1) for p in prefix)  # (B, heads, Lp, hd)
+            k = torch.cat([pk, k], dim=2)  # (B, heads, Lp+L, hd)
+            v = torch.cat([pv, v], dim=2)
         if n_q is not None:
             q, mask, L = q[:, :, L - n_q:], mask[L - n_q:], n_q  # (B, heads, n_q, hd): the last n_q queries
         x = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)  # (B, heads, L, hd)
@@ -331,8 +334,10 @@ def shared_prefix_cache(blocks, x, mask, rope=None, c=None):
     (candidate-specific) frames: one batch-1 pass over them gives, at every block, the keys and values
     that all N rows would have computed. The N rows then run only their own frames, attending to
     [cached keys, own keys] (Attention's prefix). Exact up to float rounding; it only saves work.
-    x (1, Ls, P) the shared tokens, mask the window's (L, L) mask; c (1, n_shared, P) AdaLN's
-    conditioning (None: ViT blocks). Returns one (k, v) per block, each (1, heads, Ls, hd)."""
+    The same holds for G groups of candidates with one context each (train.py's ranking term: every
+    sample's real and wrong futures): a batch-G pass, one row per group.
+    x (G, Ls, P) the shared tokens, mask the window's (L, L) mask; c (G, n_shared, P) AdaLN's
+    conditioning (None: ViT blocks). Returns one (k, v) per block, each (G, heads, Ls, hd)."""
     Ls = x.shape[1]
     mask, kept = mask[:Ls, :Ls], []
     for block in blocks:
@@ -367,16 +372,18 @@ class AdaLNPredictor(nn.Module):
         self.register_buffer("rope_perm", perm, persistent=False)
         self.register_buffer("mask", frame_causal_mask(cfg.frames, h * w), persistent=False)
 
-    def forward(self, z, a, n_shared=0, last_only=False):
-        """n_shared, last_only: the planner's exact savings (see shared_prefix_cache); the output then
-        covers frames n_shared.. only, or only the last frame: (B, T - n_shared or 1, h, w, d)."""
+    def forward(self, z, a, n_shared=0, last_only=False, groups=1):
+        """n_shared, last_only, groups: the planner's exact savings (see shared_prefix_cache): the first
+        n_shared frames are the same in every row of each of `groups` groups of consecutive rows; the
+        output then covers frames n_shared.. only, or only the last frame: (B, T - n_shared or 1, h, w, d)."""
         B, T, h, w, d = z.shape  # batch, frames, latent grid, latent dim
         s, L, Ls = n_shared, T * h * w, n_shared * h * w  # shared frames; tokens in the window, in them
         rope, mask = (self.rope_C[:L], self.rope_S[:L], self.rope_perm), self.mask[:L, :L]
         prefix = [None] * len(self.blocks)
-        if s:  # the shared frames once, from row 0: (1, Ls, P) tokens, (1, s, P) conditioning
-            prefix = shared_prefix_cache(self.blocks, self.in_proj(z[:1, :s].reshape(1, Ls, d)), mask, rope,
-                                         self.action_embed(a[:1, :s]))
+        if s:  # the shared frames once per group, from its first row: (G, Ls, P) tokens, (G, s, P) conditioning
+            first = slice(None, None, B // groups)  # rows 0, B/G, 2B/G, ...
+            prefix = shared_prefix_cache(self.blocks, self.in_proj(z[first, :s].reshape(groups, Ls, d)), mask, rope,
+                                         self.action_embed(a[first, :s]))
             rope, mask = (rope[0][Ls:], rope[1][Ls:], rope[2]), mask[Ls:]  # the rows of the other frames
         x = self.in_proj(z[:, s:].reshape(B, L - Ls, d))  # (B, L - Ls, P)
         c = self.action_embed(a[:, s:])  # (B, T - s, P): E_a(a_j), one conditioning vector per frame
@@ -404,14 +411,15 @@ class ViTPredictor(nn.Module):
         self.out_proj = nn.Linear(P, d)
         self.register_buffer("mask", frame_causal_mask(cfg.frames, h * w), persistent=False)
 
-    def forward(self, z, a, n_shared=0, last_only=False):
-        """n_shared, last_only: as AdaLNPredictor.forward (the planner's exact savings)."""
+    def forward(self, z, a, n_shared=0, last_only=False, groups=1):
+        """n_shared, last_only, groups: as AdaLNPredictor.forward (the planner's exact savings)."""
         B, T, h, w, d = z.shape
         s, n, L = n_shared, h * w, T * h * w
         mask = self.mask[:L, :L]
         prefix = [None] * len(self.blocks)
-        if s:  # the shared frames once, from row 0
-            prefix = shared_prefix_cache(self.blocks, self.tokens(z[:1, :s], a[:1, :s], 0), mask)
+        if s:  # the shared frames once per group, from its first row
+            first = slice(None, None, B // groups)
+            prefix = shared_prefix_cache(self.blocks, self.tokens(z[first, :s], a[first, :s], 0), mask)
             mask = mask[s * n:]  # the rows of the other frames
         x = self.tokens(z[:, s:], a[:, s:], s)  # (B, L - s*n, P)
         for i, block in enumerate(self.blocks):
@@ -561,12 +569,12 @@ class WorldModel(nn.Module):
         return self.project(self.encode(frames))
 
     # --- Eq. 8: zhat_{t-K+1:t+1} = Pred'(z_{t-K:t}, E_a(a_{t-K:t})) ------------
-    def predict(self, z, a, n_shared=0, last_only=False):
+    def predict(self, z, a, n_shared=0, last_only=False, groups=1):
         """z (B, T, h, w, d) with T <= cfg.frames, a (B, T, 3) raw actions ->
         zhat (B, T, h, w, d): the one-step-shifted sequence, output j predicts frame j+1.
-        n_shared, last_only: the planner's savings (plan_rollout): only the outputs of frames
+        n_shared, last_only, groups: the planner's savings (plan_rollout): only the outputs of frames
         n_shared.. (or of the last frame) are returned, the first n_shared frames being the same
-        in every row and computed once."""
+        in every row of each of `groups` groups of B/groups consecutive rows and computed once per group."""
         cfg, (h, w), d = self.cfg, self.cfg.latent_grid, self.cfg.latent_dim
         if z.dim() != 5 or tuple(z.shape[2:]) != (h, w, d):
             raise ValueError(f"expected z of shape (B, T, {h}, {w}, {d}) for {cfg.variant}, got {tuple(z.shape)}; "
@@ -578,26 +586,31 @@ class WorldModel(nn.Module):
             raise ValueError(f"expected actions of shape ({B}, {T}, {cfg.action_dim}), got {tuple(a.shape)}")
         if not 0 <= n_shared < T:
             raise ValueError(f"n_shared={n_shared} must leave at least one of the {T} frames per row")
-        return self.predictor(z, self.normalize_actions(a.to(z.dtype)), n_shared, last_only)
+        if groups < 1 or B % groups:
+            raise ValueError(f"groups={groups} must divide the batch of {B} rows into equal groups")
+        return self.predictor(z, self.normalize_actions(a.to(z.dtype)), n_shared, last_only, groups)
 
     # --- Appendix, Eqs. 19-22: autoregressive rollout ---------------------------
     def rollout(self, z_context, a_context, future_actions, tbptt=False, first_pred=None, shared_context=False):
-        """z_context (B|1, K+1, h, w, d) = z_{t-K..t}; a_context (B|1, K, 3) = a_{t-K..t-1};
+        """z_context (G, K+1, h, w, d) = z_{t-K..t}; a_context (G, K, 3) = a_{t-K..t-1};
         future_actions (B, F, 3) = a_t..a_{t+F-1}. Returns zhat_{t+1..t+F} (B, F, h, w, d).
 
-        A batch-1 context is broadcast (expand, no copy) over the B candidate trajectories.
+        G divides B: context g serves the B/G consecutive candidates g*B/G .. (g+1)*B/G - 1. G = B is
+        one context per row (training); G = 1 is the planner's one scene, broadcast (expand, no copy)
+        over its B candidate trajectories; 1 < G < B is train.py's ranking term (each sample's wrong futures).
         tbptt: detach the window before every predictor call but the first (Eq. 21), so step j's
         output has gradient through its own call only. first_pred (B, h, w, d): use it as
         zhat_{t+1} instead of calling the predictor (train.py reuses the teacher-forced window, Eq. 20).
-        shared_context: the planner's savings, see plan_rollout (which checks its batch-1 context).
+        shared_context: compute every group's context frames once (see plan_rollout; same values).
         """
         B, n_future = future_actions.shape[:2]
-        K1 = z_context.shape[1]  # K+1 frames per window
-        if a_context.shape[1] != K1 - 1 or z_context.shape[0] not in (1, B) or a_context.shape[0] not in (1, B):
-            raise ValueError(f"expected z_context (1 or {B}, K+1, h, w, d) and a_context (1 or {B}, K, 3) for "
-                             f"{B} candidates, got {tuple(z_context.shape)} and {tuple(a_context.shape)}")
-        z_win = z_context.expand(B, *z_context.shape[1:])  # (B, K+1, h, w, d), Eq. 19
-        actions = torch.cat([a_context.expand(B, -1, -1), future_actions], dim=1)  # (B, K+F, 3): a_{t-K}..a_{t+F-1}
+        G, K1 = z_context.shape[:2]  # contexts, K+1 frames per window
+        if a_context.shape[1] != K1 - 1 or B % G or a_context.shape[0] != G:
+            raise ValueError(f"expected z_context (G, K+1, h, w, d) and a_context (G, K, 3) with G dividing the {B} "
+                             f"candidates, got {tuple(z_context.shape)} and {tuple(a_context.shape)}")
+        per_row = (lambda x: x.expand(B, *x.shape[1:])) if G == 1 else (lambda x: x.repeat_interleave(B // G, 0))
+        z_win = per_row(z_context)  # (B, K+1, h, w, d), Eq. 19
+        actions = torch.cat([per_row(a_context), future_actions], dim=1)  # (B, K+F, 3): a_{t-K}..a_{t+F-1}
         preds = []
         for j in range(1, n_future + 1):
             if j == 1 and first_pred is not None:
@@ -605,8 +618,8 @@ class WorldModel(nn.Module):
             else:
                 a_win = actions[:, j - 1:j - 1 + K1]  # (B, K+1, 3): a_{t-K+j-1}..a_{t+j-1}, the last one leaves the last frame
                 z_in = z_win.detach() if (tbptt and j > 1) else z_win  # Eq. 21: sg(window) after the first call
-                if shared_context:  # plan_rollout: frames 0 .. K-j are context frames under logged actions
-                    z_next = self.predict(z_in, a_win, max(0, K1 - j), last_only=True)[:, -1]  # (B, h, w, d)
+                if shared_context:  # frames 0 .. K-j are context frames under logged actions, one set per group
+                    z_next = self.predict(z_in, a_win, max(0, K1 - j), last_only=True, groups=G)[:, -1]  # (B, h, w, d)
                 else:
                     z_next = self.predict(z_in, a_win)[:, -1]  # (B, h, w, d) = zhat_{t+j}
             preds.append(z_next)

@@ -118,8 +118,10 @@ def ranking_loss(model, z, a, target, z_ar, neg, temp, min_sep=1.0):
     Returns (loss, the share of (negative, k) pairs kept)."""
     B, M = neg.shape[:2]
     fut = a[:, K:K + F]                                                    # (B, F, 3) a_t..a_{t+F-1}
-    z_neg = model.rollout(z[:, :K + 1].repeat_interleave(M, 0), a[:, :K].repeat_interleave(M, 0),
-                          neg.flatten(0, 1), tbptt=True)                   # (B*M, F, h, w, d)
+    # Sample b's M wrong futures are rows b*M .. b*M+M-1 and share its context: their context frames
+    # run once per sample (shared_context, the planner's KV cache; the same values and gradients).
+    z_neg = model.rollout(z[:, :K + 1], a[:, :K], neg.flatten(0, 1), tbptt=True,
+                          shared_context=True)                             # (B*M, F, h, w, d)
     z_all = torch.cat([z_ar[:, None], z_neg.unflatten(0, (B, M))], 1)      # (B, 1+M, F, h, w, d)
     cost = (z_all - target[:, None, K + 1:K + 1 + F]).pow(2).flatten(3).mean(-1)   # (B, 1+M, F)
     with torch.no_grad():

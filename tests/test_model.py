@@ -308,6 +308,37 @@ def test_plan_rollout_equals_rollout(variant, residual):
         m.plan_rollout(z.expand(2, -1, -1, -1, -1), a[:, :3], fut[:2])
 
 
+@pytest.mark.parametrize("variant", ["ad-e2e-jepa", "jepa-wm"])
+def test_grouped_shared_context_rollout_equals_rollout(variant):
+    """train.py's ranking term: G samples' contexts, each shared by its M wrong futures (rows g*M ..
+    g*M+M-1). With shared_context each group's context frames run once, with gradients: in float64
+    the values and every gradient (weights and latents, truncated backprop) are those of rollout()."""
+    m = tiny(variant, adaln_init="small", pred_depth=2).double()
+    G, M = 3, 2
+    z, a = latents(m, B=G, T=4, seed=5)
+    z, a = z.double().requires_grad_(True), a.double()
+    fut = torch.randn(G * M, 8, 3, generator=torch.Generator().manual_seed(6), dtype=torch.float64)
+    outs = []
+    for shared in (False, True):
+        m.zero_grad()
+        out = m.rollout(z, a[:, :3], fut, tbptt=True, shared_context=shared)     # (G*M, 8, h, w, d)
+        gz, = torch.autograd.grad((out * torch.linspace(-1, 2, out.numel()).view_as(out).double()).sum(), z)
+        outs.append((out.detach(), gz, [p.grad.clone() if p.grad is not None else None for p in m.parameters()]))
+    # rollout's own reference: one context per row (repeat_interleave), no sharing
+    ref = m.rollout(z.repeat_interleave(M, 0), a[:, :3].repeat_interleave(M, 0), fut)
+    (o0, g0, p0), (o1, g1, p1) = outs
+    assert torch.allclose(o0, ref, atol=1e-12) and o0[:, -1].std() > 0.1
+    torch.testing.assert_close(o1, o0, rtol=0, atol=1e-10)
+    torch.testing.assert_close(g1, g0, rtol=0, atol=1e-10)
+    assert g0.abs().max() > 0
+    for a0, a1 in zip(p0, p1):
+        assert (a0 is None) == (a1 is None)
+        if a0 is not None:
+            torch.testing.assert_close(a1, a0, rtol=0, atol=1e-10)
+    with pytest.raises(ValueError, match="dividing"):
+        m.rollout(z[:2], a[:2, :3], fut[:5])
+
+
 def test_rollout_tbptt():
     m = tiny(adaln_init="small").eval()
     z, a = latents(m, B=2, T=4)

@@ -24,8 +24,9 @@ class FakeModel(torch.nn.Module):
         super().__init__()
         self.cfg = ModelConfig(variant="jepa-wm")
 
-    def predict(self, z, a):
-        return z + 1 + 0.1 * a[..., 0][..., None, None, None]
+    def predict(self, z, a, n_shared=0, last_only=False, groups=1):
+        out = z + 1 + 0.1 * a[..., 0][..., None, None, None]
+        return out[:, -1:] if last_only else out[:, n_shared:]         # WorldModel.predict's planner outputs
 
     rollout = WorldModel.rollout
 
@@ -134,8 +135,8 @@ def test_ranking_loss_closed_forms():
     assert loss.item() == 0.0 and kept == 0.0
     a[..., 1] = torch.arange(4, dtype=torch.float64).view(4, 1) * 2.0   # 2 m apart laterally, per step
     class Blind(FakeModel):
-        def predict(self, z, a):
-            return z + 1
+        def predict(self, z, a, n_shared=0, last_only=False, groups=1):
+            return (z + 1)[:, -1:] if last_only else (z + 1)[:, n_shared:]
     blind = Blind()
     loss, kept = TR.ranking_loss(blind, z, a, z, blind.rollout(z[:, :K + 1], a[:, :K], a[:, K:]),
                                  TR.rank_negatives(a[:, K:], 2), 0.1)
