@@ -4,6 +4,7 @@ bench.py -- how fast do we plan and train, and how close is that to the machine'
   python bench.py                       # CPU: planning 256..8192 candidates, training step
   python bench.py --dense-max 512       # largest vocabulary to time for the dense jepa-wm
   python bench.py --compile --profile   # + a compiled planner row and the eager op profile
+  python bench.py --vocab 256 --dense-max 0 --against /tmp/model_old.py   # did my model.py change speed it up?
 
 Prints a table and writes bench.json. All figures come from this one run (the machine is
 shared and noisy: compare ratios measured together, not numbers from different runs).
@@ -15,9 +16,12 @@ shared and noisy: compare ratios measured together, not numbers from different r
     (plan.py --plain-rollout): what the shared-frame cache and the last-frame-only block save.
   * achieved FLOP/s of the rollout (analytic FLOPs of the rollout that ran / time) and of a
     training step.
+  * the ranking term's wrong futures (train.py --rank-weight): their rollout with and without the
+    shared context.
   * peak memory (max RSS on CPU, max allocated on CUDA).
   * --compile: the same planner with a torch.compile'd predictor (plan.py --compile), same run;
-    --profile: the eager rollout's self time per aten op (where the time goes).
+    --profile: the eager rollout's self time per aten op (where the time goes);
+    --against: this model.py against another version of it, calls alternated in one process.
 Timings do not depend on the weights, so untrained models are used.
 """
 import argparse
@@ -49,6 +53,20 @@ def timeit(fn, reps=3, warmup=1, sync=lambda: None):
     return float(np.median(ts))
 
 
+def alternate(a, b, reps, sync=lambda: None):
+    """Time fn a and fn b called alternately (a b, b a, ...), after one warm-up call each: the medians
+    and the median of the per-pair ratios t_b / t_a, which the host's drift cancels from."""
+    a(), b()
+    ts = {a: [], b: []}
+    for r in range(reps):
+        for fn in ((a, b) if r % 2 else (b, a)):
+            t0 = time.perf_counter()
+            fn()
+            sync()
+            ts[fn].append(time.perf_counter() - t0)
+    return float(np.median(ts[a])), float(np.median(ts[b])), float(np.median(np.array(ts[b]) / np.array(ts[a])))
+
+
 def main():
     ap = argparse.ArgumentParser(description="Planning / training speed benchmark.")
     ap.add_argument("--device", default="auto")
@@ -60,6 +78,9 @@ def main():
                     help="also time ad-e2e-jepa with a torch.compile'd predictor (plan.py --compile), same run")
     ap.add_argument("--profile", action="store_true",
                     help="also print where an eager rollout's time goes (torch.profiler, ad-e2e-jepa, N = 256)")
+    ap.add_argument("--against", metavar="MODEL_PY",
+                    help="also time planning with another version of model.py (e.g. git show HEAD~1:model.py > "
+                         "/tmp/model_old.py), the same weights, calls alternated with this one's: the paired ratio")
     ap.add_argument("--json", default="bench.json")
     args = ap.parse_args()
     dev = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
@@ -132,6 +153,36 @@ def main():
         print("  eager rollout, share of self CPU time: " +
               ", ".join(f"{k} {100 * v:.1f} %" for k, v in res["profile_self_cpu_share"].items()))
 
+    # --- A/B: this model.py against another version of it, in one process ---------------------
+    # Separate runs on a shared host drift by +-25 % within minutes; calls alternated one by one with
+    # the same weights and inputs give a ratio that drift cancels from (the median of per-pair ratios).
+    if args.against:
+        import importlib.util
+        if not os.path.isfile(args.against):
+            raise SystemExit(f"error: --against {args.against}: no such file; write the other version first, "
+                             f"e.g. git show HEAD~1:model.py > /tmp/model_old.py")
+        spec = importlib.util.spec_from_file_location("model_against", args.against)
+        other = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(other)
+        this_m = WorldModel(ModelConfig()).to(dev).eval()
+        that_m = other.WorldModel(other.ModelConfig()).to(dev).eval()
+        try:
+            that_m.load_state_dict(this_m.state_dict())
+        except RuntimeError as e:
+            raise SystemExit(f"error: --against {args.against}: its WorldModel has other parameters than this "
+                             f"model.py's, so the two cannot run the same weights ({str(e).splitlines()[0]})")
+        cand = np.cumsum(rng.normal(size=(vocab[0], D.F, 3)) * [2.0, 0.2, 0.05], axis=1)
+        res["against"] = {"model_py": args.against}
+        for plain in (False, True):
+            with torch.autocast(autocast_dev, dtype=torch.bfloat16, enabled=args.dtype == "bf16"):
+                same = np.array_equal(P.plan_costs(this_m, frames, a_hist, cand, batch=256, plain=plain),
+                                      P.plan_costs(that_m, frames, a_hist, cand, batch=256, plain=plain))
+            t_this, t_that, ratio = alternate(planner(this_m, cand, plain), planner(that_m, cand, plain), 2 * args.reps, sync)
+            name = "plain rollout" if plain else "plan_rollout"
+            res["against"][name] = dict(this_s=t_this, against_s=t_that, speedup=ratio, same_costs=same)
+            print(f"  {name}, N={vocab[0]}, alternated {2 * args.reps}x: this model.py {t_this:.3f} s/scene, "
+                  f"{args.against} {t_that:.3f}; paired speedup {ratio:.3f}x; costs bit-equal: {same}")
+
     # --- the same planner with a compiled predictor (plan.py --compile) ------------------------
     # As plan.py --compile does it: the first call compiles for its batch shape (chunks of 256).
     if args.compile:
@@ -178,6 +229,25 @@ def main():
                         mfu_fp32=flops / t / 1e9 / peak)
     print(f"  train step (batch {B}, single-step): {t * 1e3:.0f} ms, {B / t:.0f} samples/s, predictor "
           f"{flops / t / 1e9:.1f} GFLOP/s ({100 * flops / t / 1e9 / peak:.1f} % of fp32 matmul)")
+    # --- the ranking term's wrong futures (train.py --rank-weight): forward + backward of their rollout,
+    # B = 32 samples x M = 3 (the defaults), each sample's context shared by its M rows
+    # (shared_context, as ranking_loss runs it) against one copy of the context per row.
+    Bs, M = 32, 3
+    zc = torch.randn(Bs, D.K + 1, *m.cfg.latent_grid, m.cfg.latent_dim, device=dev, requires_grad=True)
+    ac, neg = torch.randn(Bs, D.K, 3, device=dev), torch.randn(Bs * M, D.F, 3, device=dev)
+
+    def negatives(shared):
+        def run():
+            if shared:
+                z = m.rollout(zc, ac, neg, tbptt=True, shared_context=True)
+            else:
+                z = m.rollout(zc.repeat_interleave(M, 0), ac.repeat_interleave(M, 0), neg, tbptt=True)
+            z.square().mean().backward()
+        return run
+    t_sh, t_rows, ratio = alternate(negatives(True), negatives(False), args.reps, sync)
+    res["rank_negatives"] = dict(batch=Bs, negatives=M, shared_s=t_sh, per_row_s=t_rows, speedup=ratio)
+    print(f"  ranking term's wrong futures ({Bs} x {M}), rollout forward + backward: {t_sh * 1e3:.0f} ms with the "
+          f"shared context, {t_rows * 1e3:.0f} ms with one per row (paired speedup {ratio:.2f}x)")
     res["peak_memory_mb"] = (torch.cuda.max_memory_allocated() / 2 ** 20 if dev.startswith("cuda")
                              else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
     print(f"speedup over jepa-wm: " + ", ".join(f"N={n}: {s:.1f}x" for n, s in res["speedup_vs_jepa_wm"].items())

@@ -334,8 +334,8 @@ def shared_prefix_cache(blocks, x, mask, rope=None, c=None):
     (candidate-specific) frames: one batch-1 pass over them gives, at every block, the keys and values
     that all N rows would have computed. The N rows then run only their own frames, attending to
     [cached keys, own keys] (Attention's prefix). Exact up to float rounding; it only saves work.
-    The same holds for G groups of candidates with one context each (train.py's ranking term: every
-    sample's real and wrong futures): a batch-G pass, one row per group.
+    The same holds for G groups of candidates with one context each (train.py's ranking term: the
+    wrong futures of each of G samples): a batch-G pass, one row per group.
     x (G, Ls, P) the shared tokens, mask the window's (L, L) mask; c (G, n_shared, P) AdaLN's
     conditioning (None: ViT blocks). Returns one (k, v) per block, each (G, heads, Ls, hd)."""
     Ls = x.shape[1]
