@@ -54,7 +54,7 @@ def timeit(fn, reps=3, warmup=1, sync=lambda: None):
 
 
 def alternate(a, b, reps, sync=lambda: None):
-    """Time fn a and fn b called alternately (a b, b a, ...), after one warm-up call each: the medians
+    """Time fn a and fn b called alternately (b a, a b, ...), after one warm-up call each: the medians
     and the median of the per-pair ratios t_b / t_a, which the host's drift cancels from."""
     a(), b()
     ts = {a: [], b: []}
@@ -83,6 +83,9 @@ def main():
                          "/tmp/model_old.py), the same weights, calls alternated with this one's: the paired ratio")
     ap.add_argument("--json", default="bench.json")
     args = ap.parse_args()
+    if args.against and not os.path.isfile(args.against):
+        raise SystemExit(f"error: --against {args.against}: no such file; write the other version first, "
+                         f"e.g. git show HEAD~1:model.py > /tmp/model_old.py")
     dev = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     sync = torch.cuda.synchronize if dev.startswith("cuda") else (lambda: None)
     torch.manual_seed(0)
@@ -158,9 +161,6 @@ def main():
     # the same weights and inputs give a ratio that drift cancels from (the median of per-pair ratios).
     if args.against:
         import importlib.util
-        if not os.path.isfile(args.against):
-            raise SystemExit(f"error: --against {args.against}: no such file; write the other version first, "
-                             f"e.g. git show HEAD~1:model.py > /tmp/model_old.py")
         spec = importlib.util.spec_from_file_location("model_against", args.against)
         other = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(other)
