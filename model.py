@@ -183,7 +183,8 @@ class Attention(nn.Module):
 
     def forward(self, x, mask=None, rope=None, prefix=None, keep=None, n_q=None):
         """x (B, L, D) -> (B, L, D). mask: rows for x's tokens, columns for every key (prefix + x).
-        The three optional arguments serve the planner (AdaLNPredictor.forward with n_shared/last_only):
+        rope: tile_rope's tables (C, S, perm) for the 2*heads heads of q | k, one row per token of x.
+        The three other optional arguments serve the planner (AdaLNPredictor.forward with n_shared/last_only):
           prefix (k, v), each (G, heads, Lp, hd): keys and values of Lp EARLIER tokens that every row of
                  a group of B/G consecutive rows shares (a KV cache; G = 1: all rows), put before x's
                  own; keep: a list that receives x's (k, v);
@@ -196,7 +197,7 @@ class Attention(nn.Module):
             # RoPE on q and k together while they are still token-major, (B, L, 2D) rows of q | k: the
             # same products as per head on (B, heads, L, hd) views (bit-equal), but over contiguous rows
             # of 2D instead of strided rows of hd, which CPU elementwise kernels run ~1.8x faster.
-            C, S, perm = tile_rope(*rope, 2 * H)  # (L, 2D), (L, 2D), (2D,): the tables for 2H heads side by side
+            C, S, perm = rope  # (L, 2D), (L, 2D), (2D,): tile_rope's tables for q's and k's 2H heads side by side
             if torch.is_grad_enabled():
                 qkv = self.qkv(x)  # (B, L, 3D)
                 qk_sw = qkv[..., perm]  # (B, L, 2D): q | k with each rotation pair swapped
@@ -366,7 +367,8 @@ class AdaLNPredictor(nn.Module):
         # Tables for the longest window; a T-frame window uses the first T*h*w rows (frame-major order).
         t, r, col = torch.meshgrid(torch.arange(cfg.frames), torch.arange(h), torch.arange(w), indexing="ij")
         cos, sin = rope_angles(torch.stack([t, r, col], dim=-1).view(-1, 3), P // cfg.pred_heads)  # (frames*h*w, 3, s/2)
-        C, S, perm = rope_tables(cos, sin, P // cfg.pred_heads)  # (frames*h*w, head_dim) x2, (head_dim,)
+        # The per-head tables tiled for Attention's q | k rows: (frames*h*w, 2P) x2, (2P,)
+        C, S, perm = tile_rope(*rope_tables(cos, sin, P // cfg.pred_heads), 2 * cfg.pred_heads)
         self.register_buffer("rope_C", C, persistent=False)
         self.register_buffer("rope_S", S, persistent=False)
         self.register_buffer("rope_perm", perm, persistent=False)
@@ -608,7 +610,7 @@ class WorldModel(nn.Module):
         if a_context.shape[1] != K1 - 1 or B % G or a_context.shape[0] != G:
             raise ValueError(f"expected z_context (G, K+1, h, w, d) and a_context (G, K, 3) with G dividing the {B} "
                              f"candidates, got {tuple(z_context.shape)} and {tuple(a_context.shape)}")
-        per_row = (lambda x: x.expand(B, *x.shape[1:])) if G == 1 else (lambda x: x.repeat_interleave(B // G, 0))
+        per_row = (lambda x: x.expand(B, *x.shape[1:])) if G in (1, B) else (lambda x: x.repeat_interleave(B // G, 0))
         z_win = per_row(z_context)  # (B, K+1, h, w, d), Eq. 19
         actions = torch.cat([per_row(a_context), future_actions], dim=1)  # (B, K+F, 3): a_{t-K}..a_{t+F-1}
         preds = []

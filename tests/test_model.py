@@ -13,7 +13,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from model import (SIZES, VARIANTS, Attention, ModelConfig, WorldModel, apply_rope, modulate,  # noqa: E402
-                   rope_angles, rope_tables)
+                   rope_angles, rope_tables, tile_rope)
 
 
 def tiny(variant="ad-e2e-jepa", **kw):
@@ -142,7 +142,7 @@ def test_attention_rotates_every_head_of_q_and_k():
     q, k = apply_rope(q, cos.double(), sin.double()), apply_rope(k, cos.double(), sin.double())
     s = (q @ k.transpose(-1, -2) / hd ** 0.5).masked_fill(~mask, float("-inf"))
     ref = att.proj((s.softmax(-1) @ v).transpose(1, 2).reshape(B, L, D))
-    rope = rope_tables(cos.double(), sin.double(), hd)
+    rope = tile_rope(*rope_tables(cos.double(), sin.double(), hd), 2 * H)     # q | k's 2H heads
     with torch.no_grad():                                              # the inference fold
         torch.testing.assert_close(att(x, mask, rope), ref.detach(), rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(att(x, mask, rope), ref, rtol=1e-12, atol=1e-12)   # the gather
