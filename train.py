@@ -102,11 +102,11 @@ def rank_negatives(fut, n_batch, n_hard=0, gen=None):
     return torch.cat(out, 1)
 
 
-def ranking_loss(model, z, a, target, z_ar, neg, temp, min_sep=1.0):
+def ranking_loss(model, z, a, target, z_ar, neg, temp, min_sep=1.0, horizon=F):
     """Not in the paper (--rank-weight; README Findings): a listwise ranking term over candidate
     futures, the order the planner needs (Eq. 15 picks the argmin of Eq. 14's cost). For sample b
     the candidates are its own future actions (j = 0) and M wrong ones neg[b] (rank_negatives),
-    all rolled out from b's context. At every horizon k = 1..F,
+    all rolled out from b's context. At every horizon k = 1..H (H = horizon, F by default),
         c_{b,j,k} = mean over (h, w, d) of (zhat^j_{t+k} - sg(z_{t+k}))^2
         L_rank    = mean_{b,k} -log softmax_j(-c_{b,j,k} / tau_k)[j = 0],
         tau_k     = temp * mean_b sg(c_{b,0,k})   (relative: scale-free as the errors shrink),
@@ -115,25 +115,35 @@ def ranking_loss(model, z, a, target, z_ar, neg, temp, min_sep=1.0):
     is within min_sep m and 0.1 rad of the real one is left out at that k: it is not a wrong
     future. z_ar (B, F, ...): the real actions' rollout, reused from rollout_loss; the negatives'
     rollouts use the same truncated backprop (Eq. 21). neg: (B, M, F, 3).
+    A horizon H < F (--rank-horizon) rolls the negatives out H steps only: step k's prediction
+    depends on the first k actions alone, so the terms k <= H are the same as with H = F, for
+    H of the F predictor calls. Those are the cheap ones: the first K+1-k frames of step k's
+    window are shared context (run once per sample), so call k runs min(k, K+1) of its K+1
+    frames per negative (H = 4 runs 10 of H = 8's 26 frames; on 2 CPU cores, with each call's
+    fixed cost, it still took half to 2/3 of the term's extra time per step, and it planned
+    worse than H = 8: the planner reads the cost at F, README Findings).
     Returns (loss, the share of (negative, k) pairs kept)."""
-    B, M = neg.shape[:2]
-    fut = a[:, K:K + F]                                                    # (B, F, 3) a_t..a_{t+F-1}
+    if not 1 <= horizon <= F:
+        raise ValueError(f"the ranking term's horizon must be in 1..{F}, got {horizon}")
+    neg, z_ar = neg[:, :, :horizon], z_ar[:, :horizon]                   # (B, M, H, 3), (B, H, ...)
+    B, M, H = neg.shape[:3]
+    fut = a[:, K:K + H]                                                    # (B, H, 3) a_t..a_{t+H-1}
     # Sample b's M wrong futures are rows b*M .. b*M+M-1 and share its context: their context frames
     # run once per sample (shared_context, the planner's KV cache; the same values and gradients).
     z_neg = model.rollout(z[:, :K + 1], a[:, :K], neg.flatten(0, 1), tbptt=True,
-                          shared_context=True)                             # (B*M, F, h, w, d)
-    z_all = torch.cat([z_ar[:, None], z_neg.unflatten(0, (B, M))], 1)      # (B, 1+M, F, h, w, d)
-    cost = (z_all - target[:, None, K + 1:K + 1 + F]).pow(2).flatten(3).mean(-1)   # (B, 1+M, F)
+                          shared_context=True)                             # (B*M, H, h, w, d)
+    z_all = torch.cat([z_ar[:, None], z_neg.unflatten(0, (B, M))], 1)      # (B, 1+M, H, h, w, d)
+    cost = (z_all - target[:, None, K + 1:K + 1 + H]).pow(2).flatten(3).mean(-1)   # (B, 1+M, H)
     with torch.no_grad():
         # where each candidate takes the car (data.poses_from_actions: Eq. 3 composed), (B, ., F, 3)
         p_true = D.poses_from_actions(fut.detach().cpu().double().numpy())
         p_neg = D.poses_from_actions(neg.detach().cpu().double().numpy())
-        d = p_neg - p_true[:, None]                                        # (B, M, F, 3)
+        d = p_neg - p_true[:, None]                                        # (B, M, H, 3)
         near = (np.hypot(d[..., 0], d[..., 1]) < min_sep) & (np.abs(D.wrap_angle(d[..., 2])) < 0.1)
-        near = torch.from_numpy(near).to(cost.device)                      # (B, M, F)
-        keep = torch.cat([torch.ones_like(near[:, :1]), ~near], 1)         # (B, 1+M, F); j = 0 always kept
-        tau = temp * cost[:, 0].mean(0).clamp_min(1e-8)                    # (F,)
-    logits = (-cost / tau).masked_fill(~keep, float("-inf"))               # (B, 1+M, F)
+        near = torch.from_numpy(near).to(cost.device)                      # (B, M, H)
+        keep = torch.cat([torch.ones_like(near[:, :1]), ~near], 1)         # (B, 1+M, H); j = 0 always kept
+        tau = temp * cost[:, 0].mean(0).clamp_min(1e-8)                    # (H,)
+    logits = (-cost / tau).masked_fill(~keep, float("-inf"))               # (B, 1+M, H)
     loss = -torch.log_softmax(logits, dim=1)[:, 0].mean()
     return loss, keep[:, 1:].float().mean().item()
 
@@ -170,7 +180,8 @@ def compute_loss(model, batch, cfg, sigreg, step_gen):
         g = torch.Generator(device=step_gen.device).manual_seed(step_gen.initial_seed() + 1)
         n_hard = cfg.get("rank_hard", 0)
         neg = rank_negatives(batch["a"][:, K:K + F], cfg["rank_negatives"] - n_hard, n_hard, g)
-        rank, kept = ranking_loss(raw, z, batch["a"], target, parts["z_ar"], neg, cfg["rank_temp"])
+        rank, kept = ranking_loss(raw, z, batch["a"], target, parts["z_ar"], neg, cfg["rank_temp"],
+                                  horizon=cfg.get("rank_horizon", F))
         loss = loss + cfg["rank_weight"] * rank
         terms["rank"], terms["rank_kept"] = rank.item(), kept
     if variant in ("ad-e2e-jepa", "lewm") and cfg["sigreg_weight"] > 0:
@@ -399,6 +410,9 @@ def parse_args(argv=None):
                          "rate) instead of other samples' futures")
     ap.add_argument("--rank-temp", type=float, default=0.1,
                     help="--rank-weight's temperature, relative to the mean true-action error")
+    ap.add_argument("--rank-horizon", type=int, default=F,
+                    help=f"--rank-weight's last horizon: the negatives are rolled out this many steps "
+                         f"(1..{F}, default {F}: all of them)")
     ap.add_argument("--mirror", type=float, default=0.0,
                     help="fraction of training samples mirrored left-right, frames and actions (not in the "
                          "paper; README Findings); needs a second feature cache as large as the first")
@@ -440,10 +454,16 @@ if __name__ == "__main__":
     if args.rank_weight < 0 or (args.rank_weight > 0 and not args.rollout):
         sys.exit(f"error: --rank-weight {args.rank_weight}: the ranking term is a rollout-phase loss >= 0; "
                  f"add --rollout (or drop the flag)")
+    default = parse_args([])
+    tuned = [f for f in ("rank_negatives", "rank_hard", "rank_temp", "rank_horizon")
+             if getattr(args, f) != getattr(default, f)]
+    if tuned and args.rank_weight == 0:
+        sys.exit(f"error: --{tuned[0].replace('_', '-')} tunes the ranking term, which is off: add --rank-weight "
+                 f"(e.g. 0.3) or drop the flag")
     if args.rank_weight > 0 and (args.rank_negatives < 1 or args.rank_temp <= 0 or
-                                 not 0 <= args.rank_hard <= args.rank_negatives):
+                                 not 0 <= args.rank_hard <= args.rank_negatives or not 1 <= args.rank_horizon <= F):
         sys.exit(f"error: --rank-negatives {args.rank_negatives} must be >= 1, --rank-hard {args.rank_hard} between 0 "
-                 f"and it, and --rank-temp {args.rank_temp} > 0")
+                 f"and it, --rank-temp {args.rank_temp} > 0 and --rank-horizon {args.rank_horizon} in 1..{F}")
     if not 0.0 <= args.mirror <= 1.0:
         sys.exit(f"error: --mirror {args.mirror} is the fraction of mirrored training samples: give 0..1")
     if args.batch_size is None:                 # a rollout sample costs ~8x a single-step one
@@ -474,7 +494,7 @@ if __name__ == "__main__":
                sigreg_directions=args.sigreg_directions, counterfactual=args.counterfactual,
                target_grad=args.target_grad, encoder=args.encoder, init=args.init, warm_steps=warm,
                rank_weight=args.rank_weight, rank_negatives=args.rank_negatives, rank_temp=args.rank_temp,
-               rank_hard=args.rank_hard, mirror=args.mirror)
+               rank_hard=args.rank_hard, rank_horizon=args.rank_horizon, mirror=args.mirror)
     # The warm-start phase's settings: the single-step default's (no-op when warm_steps = 0).
     cfg_warm = dict(cfg, rollout=False, batch_size=64, max_steps=warm, lr=1e-3, warmup_steps=100)
     if warm and 64 % world:
@@ -552,7 +572,7 @@ if __name__ == "__main__":
         # key that checkpoints made before it existed lack (the ranking term, --mirror: off).
         same = dict.fromkeys(("model", "rollout", "sigreg_weight", "batch_size", "max_steps", "lr", "seed", "encoder",
                               "init", "warm_steps"))
-        same.update(rank_weight=0.0, rank_negatives=3, rank_hard=0, rank_temp=0.1, mirror=0.0)
+        same.update(rank_weight=0.0, rank_negatives=3, rank_hard=0, rank_temp=0.1, rank_horizon=F, mirror=0.0)
         for k, old in same.items():
             if ckpt["config"].get(k, old) != cfg[k]:
                 sys.exit(f"error: --resume with {k}={cfg[k]!r} but the checkpoint was made with {k}="

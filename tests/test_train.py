@@ -66,9 +66,12 @@ def test_truncated_backprop():
     assert g[:, :K + 1].abs().max().item() > 0       # the teacher-forced term does reach them
 
 
-def test_ranking_loss_batched_equals_a_loop_by_hand():
+@pytest.mark.parametrize("H", [F, 3])
+def test_ranking_loss_batched_equals_a_loop_by_hand(H):
     """The batched ranking term against one rollout per (sample, candidate) and the softmax,
-    the near-duplicate mask (numpy poses) and the temperature computed one by one."""
+    the near-duplicate mask (numpy poses) and the temperature computed one by one. With a
+    horizon H < F the loop still rolls out all F steps and keeps the first H costs: the
+    shortened rollout must give the same terms."""
     torch.manual_seed(0)
     cfg = ModelConfig(enc_dim=32, enc_depth=1, enc_heads=2, pred_dim=32, pred_depth=1, pred_heads=2,
                       adaln_init="small")
@@ -82,7 +85,7 @@ def test_ranking_loss_batched_equals_a_loop_by_hand():
     a[1, K:] = a[2, K:] + 1e-3                                         # sample 2 is a near-duplicate of 1's future
     _, _, parts = TR.rollout_loss(m, z, a, z, return_parts=True)
     neg = TR.rank_negatives(a[:, K:], M - 1, 1, torch.Generator().manual_seed(0))   # 2 in-batch, 1 hard
-    loss, kept = TR.ranking_loss(m, z, a, z, parts["z_ar"], neg, temp)
+    loss, kept = TR.ranking_loss(m, z, a, z, parts["z_ar"], neg, temp, horizon=H)
     cost = np.zeros((B, 1 + M, F)); keep = np.ones((B, 1 + M, F), bool)
     for b in range(B):
         for j in range(1 + M):
@@ -95,10 +98,11 @@ def test_ranking_loss_batched_equals_a_loop_by_hand():
                 d = D.poses_from_actions(fut.numpy()) - D.poses_from_actions(a[b, K:].numpy())
                 keep[b, j] = ~((np.hypot(d[:, 0], d[:, 1]) < 1.0) & (np.abs(D.wrap_angle(d[:, 2])) < 0.1))
     assert not keep[1, 1].all() and keep[1, 1, 0] == False             # the duplicate is left out
-    tau = temp * cost[:, 0].mean(0)                                    # (F,)
+    cost, keep = cost[..., :H], keep[..., :H]                          # the horizons the term covers
+    tau = temp * cost[:, 0].mean(0)                                    # (H,)
     want = []
     for b in range(B):
-        for k in range(F):
+        for k in range(H):
             lg = -cost[b, keep[b, :, k], k] / tau[k]                   # j = 0 comes first
             want.append(-(lg[0] - np.log(np.exp(lg).sum())))
     assert abs(loss.item() - np.mean(want)) < 1e-9
@@ -313,6 +317,10 @@ def test_bad_flags(tiny_data, tmp_path, script_error):
     assert "add --rollout" in script_error("train.py", "--rank-weight", "0.1", "--data", tiny_data)
     assert "--rank-negatives 0" in script_error("train.py", "--rollout", "--rank-weight", "0.1", "--rank-negatives", "0",
                                                 "--data", tiny_data)
+    assert "--rank-horizon 9" in script_error("train.py", "--rollout", "--rank-weight", "0.1", "--rank-horizon", "9",
+                                              "--data", tiny_data)
+    assert "the ranking term, which is off" in script_error("train.py", "--rollout", "--rank-horizon", "4",
+                                                            "--data", tiny_data)
     assert "--mirror 1.5" in script_error("train.py", "--mirror", "1.5", "--data", tiny_data)
     assert "need a larger batch" in script_error("train.py", "--rollout", "--rank-weight", "0.1", "--rank-negatives",
                                                  "8", "--batch-size", "8", "--data", tiny_data)
