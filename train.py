@@ -135,7 +135,7 @@ def ranking_loss(model, z, a, target, z_ar, neg, temp, min_sep=1.0, horizon=F):
     z_all = torch.cat([z_ar[:, None], z_neg.unflatten(0, (B, M))], 1)      # (B, 1+M, H, h, w, d)
     cost = (z_all - target[:, None, K + 1:K + 1 + H]).pow(2).flatten(3).mean(-1)   # (B, 1+M, H)
     with torch.no_grad():
-        # where each candidate takes the car (data.poses_from_actions: Eq. 3 composed), (B, ., F, 3)
+        # where each candidate takes the car (data.poses_from_actions: Eq. 3 composed), (B, ., H, 3)
         p_true = D.poses_from_actions(fut.detach().cpu().double().numpy())
         p_neg = D.poses_from_actions(neg.detach().cpu().double().numpy())
         d = p_neg - p_true[:, None]                                        # (B, M, H, 3)
