@@ -419,6 +419,11 @@ def parse_args(argv=None):
     ap.add_argument("--pred-residual", action="store_true",
                     help="predictor outputs z_j + delta (not in the paper; README 'Findings')")
     args = ap.parse_args(argv)
+    tuned = [f for f in ("rank_negatives", "rank_hard", "rank_temp", "rank_horizon")
+             if getattr(args, f) != ap.get_default(f)]
+    if tuned and args.rank_weight == 0:
+        sys.exit(f"error: --{tuned[0].replace('_', '-')} tunes the ranking term, which is off: add --rank-weight "
+                 f"(e.g. 0.3) or drop the flag")
     return args
 
 
@@ -454,12 +459,6 @@ if __name__ == "__main__":
     if args.rank_weight < 0 or (args.rank_weight > 0 and not args.rollout):
         sys.exit(f"error: --rank-weight {args.rank_weight}: the ranking term is a rollout-phase loss >= 0; "
                  f"add --rollout (or drop the flag)")
-    default = parse_args([])
-    tuned = [f for f in ("rank_negatives", "rank_hard", "rank_temp", "rank_horizon")
-             if getattr(args, f) != getattr(default, f)]
-    if tuned and args.rank_weight == 0:
-        sys.exit(f"error: --{tuned[0].replace('_', '-')} tunes the ranking term, which is off: add --rank-weight "
-                 f"(e.g. 0.3) or drop the flag")
     if args.rank_weight > 0 and (args.rank_negatives < 1 or args.rank_temp <= 0 or
                                  not 0 <= args.rank_hard <= args.rank_negatives or not 1 <= args.rank_horizon <= F):
         sys.exit(f"error: --rank-negatives {args.rank_negatives} must be >= 1, --rank-hard {args.rank_hard} between 0 "
