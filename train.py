@@ -157,8 +157,9 @@ def latents(model, x):
     return model.project(x) if variant == "ad-e2e-jepa" else x
 
 
-def compute_loss(model, batch, cfg, sigreg, step_gen):
-    """All variants' objectives. batch: dict with 'x' (encoder features or frames) and 'a'."""
+def compute_loss(model, batch, cfg, sigreg, step_gen, with_rank=True):
+    """All variants' objectives. batch: dict with 'x' (encoder features or frames) and 'a'.
+    with_rank=False skips the ranking term on this step (--rank-every)."""
     raw = model
     variant = raw.cfg.variant
     z = latents(raw, batch["x"])
@@ -174,7 +175,7 @@ def compute_loss(model, batch, cfg, sigreg, step_gen):
         pred, _ = single_step_loss(model, z, batch["a"], target)
         terms = {}
     loss, terms["pred"] = pred, pred.item()
-    if cfg["rollout"] and cfg.get("rank_weight", 0) > 0 and raw.training:
+    if cfg["rollout"] and cfg.get("rank_weight", 0) > 0 and raw.training and with_rank:
         # Training only: the validation loss stays Eq. 12's, comparable with runs without the term.
         # The hard negatives' draws come from their own generator, seeded per step like SIGReg's.
         g = torch.Generator(device=step_gen.device).manual_seed(step_gen.initial_seed() + 1)
@@ -201,8 +202,8 @@ class Objective(torch.nn.Module):
         super().__init__()
         self.model, self.cfg, self.sigreg = model, cfg, sigreg
 
-    def forward(self, batch, step_gen):
-        return compute_loss(self.model, batch, self.cfg, self.sigreg, step_gen)
+    def forward(self, batch, step_gen, with_rank=True):
+        return compute_loss(self.model, batch, self.cfg, self.sigreg, step_gen, with_rank)
 
 
 def lr_at(step, cfg):
@@ -413,13 +414,16 @@ def parse_args(argv=None):
     ap.add_argument("--rank-horizon", type=int, default=F,
                     help=f"--rank-weight's last horizon: the negatives are rolled out this many steps "
                          f"(1..{F}, default {F}: all of them)")
+    ap.add_argument("--rank-every", type=int, default=1,
+                    help="--rank-weight on every N-th step only (default 1: every step); the other steps "
+                         "are plain rollout steps, so the term costs 1/N of its time")
     ap.add_argument("--mirror", type=float, default=0.0,
                     help="fraction of training samples mirrored left-right, frames and actions (not in the "
                          "paper; README Findings); needs a second feature cache as large as the first")
     ap.add_argument("--pred-residual", action="store_true",
                     help="predictor outputs z_j + delta (not in the paper; README 'Findings')")
     args = ap.parse_args(argv)
-    tuned = [f for f in ("rank_negatives", "rank_hard", "rank_temp", "rank_horizon")
+    tuned = [f for f in ("rank_negatives", "rank_hard", "rank_temp", "rank_horizon", "rank_every")
              if getattr(args, f) != ap.get_default(f)]
     if tuned and args.rank_weight == 0:
         sys.exit(f"error: --{tuned[0].replace('_', '-')} tunes the ranking term, which is off: add --rank-weight "
@@ -460,9 +464,11 @@ if __name__ == "__main__":
         sys.exit(f"error: --rank-weight {args.rank_weight}: the ranking term is a rollout-phase loss >= 0; "
                  f"add --rollout (or drop the flag)")
     if args.rank_weight > 0 and (args.rank_negatives < 1 or args.rank_temp <= 0 or
-                                 not 0 <= args.rank_hard <= args.rank_negatives or not 1 <= args.rank_horizon <= F):
+                                 not 0 <= args.rank_hard <= args.rank_negatives or not 1 <= args.rank_horizon <= F
+                                 or args.rank_every < 1):
         sys.exit(f"error: --rank-negatives {args.rank_negatives} must be >= 1, --rank-hard {args.rank_hard} between 0 "
-                 f"and it, --rank-temp {args.rank_temp} > 0 and --rank-horizon {args.rank_horizon} in 1..{F}")
+                 f"and it, --rank-temp {args.rank_temp} > 0, --rank-horizon {args.rank_horizon} in 1..{F} and "
+                 f"--rank-every {args.rank_every} >= 1")
     if not 0.0 <= args.mirror <= 1.0:
         sys.exit(f"error: --mirror {args.mirror} is the fraction of mirrored training samples: give 0..1")
     if args.batch_size is None:                 # a rollout sample costs ~8x a single-step one
@@ -493,7 +499,8 @@ if __name__ == "__main__":
                sigreg_directions=args.sigreg_directions, counterfactual=args.counterfactual,
                target_grad=args.target_grad, encoder=args.encoder, init=args.init, warm_steps=warm,
                rank_weight=args.rank_weight, rank_negatives=args.rank_negatives, rank_temp=args.rank_temp,
-               rank_hard=args.rank_hard, rank_horizon=args.rank_horizon, mirror=args.mirror)
+               rank_hard=args.rank_hard, rank_horizon=args.rank_horizon, rank_every=args.rank_every,
+               mirror=args.mirror)
     # The warm-start phase's settings: the single-step default's (no-op when warm_steps = 0).
     cfg_warm = dict(cfg, rollout=False, batch_size=64, max_steps=warm, lr=1e-3, warmup_steps=100)
     if warm and 64 % world:
@@ -571,7 +578,7 @@ if __name__ == "__main__":
         # key that checkpoints made before it existed lack (the ranking term, --mirror: off).
         same = dict.fromkeys(("model", "rollout", "sigreg_weight", "batch_size", "max_steps", "lr", "seed", "encoder",
                               "init", "warm_steps"))
-        same.update(rank_weight=0.0, rank_negatives=3, rank_hard=0, rank_temp=0.1, rank_horizon=F, mirror=0.0)
+        same.update(rank_weight=0.0, rank_negatives=3, rank_hard=0, rank_temp=0.1, rank_horizon=F, rank_every=1, mirror=0.0)
         for k, old in same.items():
             if ckpt["config"].get(k, old) != cfg[k]:
                 sys.exit(f"error: --resume with {k}={cfg[k]!r} but the checkpoint was made with {k}="
@@ -726,7 +733,8 @@ if __name__ == "__main__":
         for group in opt.param_groups:
             group["lr"] = lr
         with autocast:
-            loss, terms = objective(batch, step_gen)
+            # --rank-every N: the ranking term on the main phase's steps 0, N, 2N, ... only
+            loss, terms = objective(batch, step_gen, with_rank=s % cfg["rank_every"] == 0)
         if not torch.isfinite(loss):
             bad = [k for k, v in terms.items() if not math.isfinite(v)]
             sys.exit(f"error: non-finite loss at step {step} (terms {bad}); the last good checkpoint "

@@ -276,6 +276,14 @@ def test_init_starts_from_another_runs_weights(tiny_data, tiny_ckpt, tmp_path, s
     # 1e-8 within which b matches a: so b can only have its weights through --init
     assert torch.allclose(a[key], b[key], atol=1e-8) and not torch.allclose(a[key], c[key], atol=1e-6)
     assert history(out, "b")["config"]["init"] == a_ckpt
+    # --rank-every 2, at the same vanishing LR (so the weights stay b's): the ranking term is on
+    # the main phase's steps 0 and 2 only; step 0's loss is b's plus the term, step 1's is b's
+    run_train(tiny_data, out, "--max-steps", "3", "--rollout", "--name", "r", "--lr", "1e-12", "--init", a_ckpt,
+              "--rank-weight", "0.3", "--rank-negatives", "2", "--rank-every", "2")
+    hb, hr = history(out, "b")["history"], history(out, "r")["history"]
+    assert ["rank" in x for x in hr] == [True, False, True]
+    assert np.isclose(hr[0]["loss"], hb[0]["loss"] + 0.3 * hr[0]["rank"], rtol=1e-5) and hr[0]["rank"] > 0.01
+    assert np.isclose(hr[1]["loss"], hb[1]["loss"], rtol=1e-5)
     assert "pass --model ad-e2e-jepa" in script_error("train.py", "--model", "lewm", "--init", a_ckpt,
                                                       "--data", tiny_data, "--out", out, "--name", "d")
     assert "add --rollout" in script_error("train.py", "--warm-steps", "5", "--data", tiny_data, "--out", out, "--name", "e")
@@ -321,6 +329,8 @@ def test_bad_flags(tiny_data, tmp_path, script_error):
                                               "--data", tiny_data)
     assert "the ranking term, which is off" in script_error("train.py", "--rollout", "--rank-horizon", "4",
                                                             "--data", tiny_data)
+    assert "--rank-every 0" in script_error("train.py", "--rollout", "--rank-weight", "0.1", "--rank-every", "0",
+                                            "--data", tiny_data)
     assert "--mirror 1.5" in script_error("train.py", "--mirror", "1.5", "--data", tiny_data)
     assert "need a larger batch" in script_error("train.py", "--rollout", "--rank-weight", "0.1", "--rank-negatives",
                                                  "8", "--batch-size", "8", "--data", tiny_data)
