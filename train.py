@@ -416,7 +416,7 @@ def parse_args(argv=None):
                          f"(1..{F}, default {F}: all of them)")
     ap.add_argument("--rank-every", type=int, default=1,
                     help="--rank-weight on every N-th step only (default 1: every step); the other steps "
-                         "are plain rollout steps, so the term costs 1/N of its time")
+                         "are plain rollout steps, so the term costs about 1/N of its time")
     ap.add_argument("--mirror", type=float, default=0.0,
                     help="fraction of training samples mirrored left-right, frames and actions (not in the "
                          "paper; README Findings); needs a second feature cache as large as the first")

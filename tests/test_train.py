@@ -265,7 +265,8 @@ def test_two_processes_match_one(tiny_data, tmp_path):
 def test_init_starts_from_another_runs_weights(tiny_data, tiny_ckpt, tmp_path, script_error):
     # A run with --init and a vanishing LR ends where the other run (the session's tiny
     # checkpoint) ended; the same run without --init starts from fresh weights (different);
-    # a mismatched model is refused.
+    # a mismatched model is refused. The --init run also serves as the plain reference of a
+    # --rank-every run below (the same weights, batches and SIGReg directions).
     out, a_ckpt = str(tmp_path), tiny_ckpt
     run_train(tiny_data, out, "--max-steps", "2", "--rollout", "--name", "b", "--lr", "1e-12", "--init", a_ckpt)
     run_train(tiny_data, out, "--max-steps", "2", "--rollout", "--warm-steps", "0", "--name", "c", "--lr", "1e-12")
