@@ -512,6 +512,14 @@ class Camera:
         # the pixels that never see the ground (sky above the horizon, haze beyond max_dist).
         self.haze_fog = self.haze * (1 - self.fog)
         self.background = np.where(np.isinf(self.dist)[..., None], self.sky, self.haze)
+        # render() works on the ground pixels alone (~63 % of the image), as flat arrays: their
+        # ground points, fog and haze, and the rest of the image as uint8 once.
+        self.ground_px = np.flatnonzero(self.is_ground.ravel())                 # (n_ground,) pixel indices
+        gp = self.ground.reshape(-1, 2)[self.ground_px]
+        self.ground_x, self.ground_y = gp[:, 0].copy(), gp[:, 1].copy()         # (n_ground,) each, ego frame
+        self.ground_fog = self.fog.reshape(-1, 1)[self.ground_px]               # (n_ground, 1)
+        self.ground_haze_fog = self.haze_fog.reshape(-1, 3)[self.ground_px]     # (n_ground, 3)
+        self.background_u8 = np.where(self.is_ground[..., None], 0, self.background).astype(np.uint8)  # (H, W, 3)
 
     def project(self, pts_ego):
         """Ego-frame 3-D points (..., 3) -> pixel (u, v) at supersampled res and depth z_cam."""
@@ -525,18 +533,20 @@ class Camera:
         Returns (height, width, 3) uint8."""
         cc = self.cc
         c, s = np.cos(pose[2]), np.sin(pose[2])
-        g = self.ground
-        wx = pose[0] + c * g[..., 0] - s * g[..., 1]
-        wy = pose[1] + s * g[..., 0] + c * g[..., 1]
+        # Every ground pixel's ground point in world coordinates (ego -> world, Eq. 3's rotation).
+        gx, gy = self.ground_x, self.ground_y                            # (n_ground,) ego frame
+        wx = pose[0] + c * gx - s * gy
+        wy = pose[1] + s * gx + c * gy
         n = tex.shape[0]
         ix = np.clip(((wx - bounds[0]) / res).astype(np.int64), 0, n - 1)
         iy = np.clip(((wy - bounds[0]) / res).astype(np.int64), 0, n - 1)
-        inside = self.is_ground & (wx > bounds[0]) & (wx < bounds[1]) & (wy > bounds[0]) & (wy < bounds[1])
-        ground = np.where(inside[..., None], tex[np.where(inside, iy, 0), np.where(inside, ix, 0)],
-                          np.array([95, 125, 60], float))
-        ground = ground * self.fog + self.haze_fog                      # distance haze
-        img = np.where(self.is_ground[..., None], ground, self.background)
-        im = Image.fromarray(img.astype(np.uint8))
+        inside = (wx > bounds[0]) & (wx < bounds[1]) & (wy > bounds[0]) & (wy < bounds[1])
+        ground = tex.reshape(-1, 3)[iy * n + ix]                          # (n_ground, 3) uint8 texels
+        ground[~inside] = (95, 125, 60)                                   # grass beyond the map's edge
+        ground = ground * self.ground_fog + self.ground_haze_fog          # distance haze, float64
+        img = self.background_u8.copy()                                   # sky and far haze
+        img.reshape(-1, 3)[self.ground_px] = ground.astype(np.uint8)
+        im = Image.fromarray(img)
         if len(boxes):
             self._draw_boxes(ImageDraw.Draw(im), pose, boxes)
         if cc.supersample > 1:
@@ -574,17 +584,19 @@ class Camera:
         fog = np.exp(-dist / 90.0)[:, None, None]
         cols = np.clip(b[:, None, 7:10] * shade[None, :, None] * fog + self.haze * (1 - fog), 0, 255).astype(int)
         fuv = uv[:, faces]                                         # (nb, 5, 4, 2)
+        in_front = (fz > 0.1).all(-1)                              # (nb, 5) faces wholly past the near plane
+        cols = cols.tolist()
         for bi in np.argsort(-dist):               # painter's algorithm: far to near
             if not vis[bi]:
                 continue
             for fi in np.flatnonzero(front[bi]):
-                if (fz[bi, fi] > 0.1).all():
+                if in_front[bi, fi]:
                     poly = fuv[bi, fi]
                 else:
                     poly = self._clip_near(P[bi, fi])
                     if poly is None:
                         continue
-                draw.polygon([(float(x), float(y)) for x, y in poly], fill=tuple(cols[bi, fi]))
+                draw.polygon(poly.ravel().tolist(), fill=tuple(cols[bi][fi]))   # [x0, y0, x1, y1, ...]
 
     def _clip_near(self, P, near=0.1):
         """Clip a face (4, 3) in the ego frame against the camera's near plane; pixels or None."""
@@ -881,6 +893,11 @@ class World:
 # and renders its logs); every log is seeded from (map seed, log index), so the bytes do not
 # depend on the number of workers.
 
+# zlib level of the frames' PNGs: 1 encodes ~4x faster than PIL's default 6 for ~15 % larger
+# files (5.9 against 5.1 KB a frame), the same pixels; decoding is as fast.
+PNG_LEVEL = 1
+
+
 def _build_map_job(args):
     root, split, map_seed, n_logs, cfg_dict = args
     cfg = _cfg_from_dict(cfg_dict)
@@ -895,7 +912,7 @@ def _build_map_job(args):
         os.makedirs(d)
         for f, i in enumerate(range(0, len(log["ego"]), STEP)):
             img = world.render(log["ego"][i], log["agents"][i], log["agent_colors"], log["lights"][i])
-            Image.fromarray(img).save(os.path.join(d, f"{f:04d}.png"), optimize=False)
+            Image.fromarray(img).save(os.path.join(d, f"{f:04d}.png"), compress_level=PNG_LEVEL)
         log["map_seed"] = np.int64(map_seed)
         _save_npz(os.path.join(root, split, name, "log.npz"), log)
         if split == "train" and cfg.counterfactual > 0:
@@ -953,7 +970,7 @@ def render_counterfactuals(world, log, frac, rng, log_dir, explore=0.5):
         for k_, p in enumerate(pw):
             i = (cur + 1 + k_) * STEP
             img = world.render(p, log["agents"][i], log["agent_colors"], log["lights"][i])
-            Image.fromarray(img).save(os.path.join(d, f"{j:04d}_{k_}.png"), optimize=False)
+            Image.fromarray(img).save(os.path.join(d, f"{j:04d}_{k_}.png"), compress_level=PNG_LEVEL)
         poses.append(P)
     return dict(cf_start=starts + K, cf_poses=np.array(poses).reshape(-1, F, 3))
 
@@ -1078,7 +1095,7 @@ class Dataset:
         self.root, self.split = root, split
         self.cfg = _cfg_from_dict(self.meta["config"])
         self.logs, frames, win, poses, command, log_id, t10, prev = [], [], [], [], [], [], [], []
-        cf_win, cf_poses, cf_frames_files = [], [], []
+        cf_win, cf_poses, cf_frames_files, frame_files = [], [], [], []
         n_frames = 0
         for li, name in enumerate(self.meta["logs"][split]):
             d = os.path.join(root, split, name)
@@ -1094,6 +1111,7 @@ class Dataset:
                 raise DataError(f"dataset at {root} is corrupt: {split}/{name} has {len(files)} frames, expected "
                                 f"{T2}; rebuild with `python data.py --out {root} --force`")
             self.logs.append(log)
+            frame_files += [os.path.join(d, "frames", f) for f in files]
             if load_frames:
                 frames.append(np.stack([np.asarray(Image.open(os.path.join(d, "frames", f)).convert("RGB"))
                                         for f in files]))
@@ -1132,12 +1150,35 @@ class Dataset:
             self.cf_win = np.zeros((0, WINDOW), int)
             self.cf_poses = self.cf_actions = np.zeros((0, WINDOW, 3))
         self.frames = np.concatenate(frames) if load_frames else None
+        # The PNG of every frame, in self.frames' order (the logged frames, then the counterfactual
+        # futures). With load_frames=False nothing is decoded here: read_frames decodes the frames
+        # a caller asks for. train.py and transfer.py open the splits that way, since once the
+        # frozen encoder's features are cached they need every 97th frame only (the cache's key);
+        # decoding all 53k frames of the default training split costs ~40 s per run.
+        self.frame_files = frame_files + cf_frames_files
+        first = self.frames[:1] if load_frames else self.read_frames([0])
+        self.frame_shape = (len(self.frame_files), *first.shape[1:])           # (n_frames, H, W, 3)
         self.command, self.log_id = np.array(command), np.array(log_id)
         self.t10, self.prev = np.array(t10), np.array(prev)
         self._maps, self._worlds = {}, {}
 
     def __len__(self):
         return len(self.win)
+
+    def read_frames(self, idx):
+        """Frames idx (ints) -> (len(idx), H, W, 3) uint8: frames[idx], decoded from their PNGs when
+        the split was opened with load_frames=False."""
+        idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+        if self.frames is not None:
+            return self.frames[idx]
+        out = []
+        for j in idx:
+            try:
+                out.append(np.asarray(Image.open(self.frame_files[j]).convert("RGB")))
+            except (OSError, ValueError) as e:
+                raise DataError(f"dataset at {self.root} is corrupt: frame {self.frame_files[j]} unreadable ({e}); "
+                                f"rebuild it with `python data.py --out {self.root} --force`")
+        return np.stack(out) if out else np.zeros((0, *self.frame_shape[1:]), np.uint8)
 
     def statistics(self):
         fut = self.poses[:, K + 1:]                                               # (S, 8, 3)
@@ -1238,15 +1279,17 @@ def build_vocab(futures, k, seed=0, iters=25):
         assign = np.empty(len(X), int)
         dist = np.empty(len(X))
         cc = (C ** 2).sum(1)
-        for a in range(0, len(X), 4096):                                       # chunked (S, k) distances
-            # ||x - c||^2 = ||x||^2 - 2 x.c + ||c||^2, built in place in one (4096, k) array instead
-            # of three temporaries (scaling by -2 is exact: the bits of the one-line expression)
-            D = X[a:a + 4096] @ C.T                                             # (chunk, k)
+        for a in range(0, len(X), 256):                                        # chunked (S, k) distances
+            # ||x - c||^2 = ||x||^2 - 2 x.c + ||c||^2, built in place in one (256, k) array instead
+            # of three temporaries (scaling by -2 is exact: the bits of the one-line expression).
+            # 256 rows x 8192 anchors (16 MB) stay in the CPU's cache through the four passes over
+            # them; 4096-row chunks (268 MB) went to memory and back each pass: 2.5x slower, same bits.
+            D = X[a:a + 256] @ C.T                                              # (chunk, k)
             D *= -2
-            D += xx[a:a + 4096, None]
+            D += xx[a:a + 256, None]
             D += cc[None]
-            assign[a:a + 4096] = D.argmin(1)
-            dist[a:a + 4096] = D[np.arange(len(D)), assign[a:a + 4096]]
+            assign[a:a + 256] = D.argmin(1)
+            dist[a:a + 256] = D[np.arange(len(D)), assign[a:a + 256]]
         counts = np.bincount(assign, minlength=k)
         sums = np.zeros_like(C)
         np.add.at(sums, assign, X)

@@ -217,31 +217,40 @@ def lr_at(step, cfg):
 @torch.no_grad()
 def encode_frames(model, frames, device, cache_dir=None, chunk=256, mirror=False):
     """Frozen-encoder features of every frame: (n, Hp, Wp, D) float32 on CPU.
+    frames: (n, H, W, 3) uint8, or a data.Dataset opened with load_frames=False, whose frames are
+    then decoded only where needed: every 97th for the cache's key, all of them (chunk by chunk,
+    never all at once) only when the cache misses.
     The encoder never changes, so the features are computed once and cached on disk, keyed by
     a hash of the encoder's weights and of the frames (a different encoder or dataset never
     reuses a stale cache). mirror=True: the features of the frames flipped left-right (--mirror;
     a ViT is not flip-equivariant, so they are not the flipped features of the frames)."""
+    lazy = isinstance(frames, D.Dataset)
+    shape = frames.frame_shape if lazy else frames.shape                        # (n, H, W, 3)
+    read = frames.read_frames if lazy else (lambda idx: frames[idx])           # frames[idx], decoded if lazy
     path = None
     if cache_dir is not None:
         h = hashlib.sha256()
         for k, v in sorted(model.encoder.state_dict().items()):
             h.update(k.encode()); h.update(v.cpu().numpy().tobytes())
-        h.update(np.ascontiguousarray(frames[::97]).tobytes()); h.update(str(frames.shape).encode())
+        h.update(np.ascontiguousarray(read(np.arange(0, shape[0], 97))).tobytes()); h.update(str(tuple(shape)).encode())
         if mirror:
             h.update(b"mirror")
         path = os.path.join(cache_dir, f"enc_{h.hexdigest()[:16]}.pt")
         if os.path.exists(path):
-            return torch.load(path)
+            # Memory-mapped: the 3.3 GB of the default's training features are paged in as the
+            # batches touch them (and shared between DDP ranks) instead of read and copied up
+            # front, ~20 s at every start. The values are the same.
+            return torch.load(path, mmap=True)
     # Filled in place, chunk by chunk: a list of chunks and a torch.cat would hold every feature
     # twice at the end (at 288 training maps: 2 x 13.7 GB, more than the machine has).
     out = None
-    for i in range(0, len(frames), chunk):
-        x = torch.from_numpy(frames[i:i + chunk]).to(device).permute(0, 3, 1, 2)   # (n, 3, H, W) uint8
+    for i in range(0, shape[0], chunk):
+        x = torch.from_numpy(read(np.arange(i, min(i + chunk, shape[0])))).to(device).permute(0, 3, 1, 2)   # (n, 3, H, W) uint8
         if mirror:
             x = x.flip(-1)                                                        # left <-> right
         f = model.encode(x[:, None]).squeeze(1).float().cpu()                     # (n, Hp, Wp, D)
         if out is None:
-            out = torch.empty((len(frames), *f.shape[1:]))                        # (N, Hp, Wp, D)
+            out = torch.empty((shape[0], *f.shape[1:]))                           # (N, Hp, Wp, D)
         out[i:i + len(f)] = f
     if path is not None:
         os.makedirs(cache_dir, exist_ok=True)
@@ -523,7 +532,10 @@ if __name__ == "__main__":
             D.load_or_build(args.data, dcfg)
         if ddp:
             dist.barrier()                      # other ranks wait for rank 0 to build the data
-        train_ds, val_ds = D.Dataset(args.data, "train"), D.Dataset(args.data, "val")
+        # Only lewm reads frames in training; the others read the frozen encoder's features, so
+        # their frames are decoded only if the feature cache misses (encode_frames).
+        lazy = args.model != "lewm"
+        train_ds, val_ds = (D.Dataset(args.data, sp, load_frames=not lazy) for sp in ("train", "val"))
     except D.DataError as e:
         sys.exit(f"error: {e}")
     data_hash = train_ds.meta["settings_hash"]
@@ -552,7 +564,7 @@ if __name__ == "__main__":
     print0(f"data {args.data} ({data_hash}): {len(pool_w)} train samples / {len(val_ds)} val windows, {T} frames each")
 
     # --- model -----------------------------------------------------------------------------
-    H_img, W_img = train_ds.frames.shape[1:3]
+    H_img, W_img = train_ds.frame_shape[1:3]
     mcfg = ModelConfig(variant=args.model, img_h=H_img, img_w=W_img)
     arch = (("pred_depth", args.pred_depth), ("pred_dim", args.pred_dim), ("adaln_init", args.adaln_init),
             ("pred_residual", args.pred_residual or None))  # architecture flags; None = model.py's default
@@ -659,17 +671,14 @@ if __name__ == "__main__":
         cache = os.path.join(args.data, "cache")
         if ddp and not master:
             dist.barrier()                      # rank 0 computes and caches the features first
-        feats = {"train": encode_frames(raw_model, train_ds.frames, device, cache),
-                 "val": encode_frames(raw_model, val_ds.frames, device, cache)}
+        feats = {"train": encode_frames(raw_model, train_ds, device, cache),
+                 "val": encode_frames(raw_model, val_ds, device, cache)}
         if args.mirror > 0:
-            feats["train_flip"] = encode_frames(raw_model, train_ds.frames, device, cache, mirror=True)
+            feats["train_flip"] = encode_frames(raw_model, train_ds, device, cache, mirror=True)
         if ddp and master:
             dist.barrier()
-        n_enc = len(train_ds.frames) * (2 if args.mirror > 0 else 1) + len(val_ds.frames)
+        n_enc = train_ds.frame_shape[0] * (2 if args.mirror > 0 else 1) + val_ds.frame_shape[0]
         print0(f"encoded {n_enc} frames with the frozen encoder in {time.time() - t0:.1f}s")
-        # From here on the features stand in for the frames, which only lewm reads: let the
-        # training frames go (5 GB of RAM at 288 maps, next to 13.7 GB of features).
-        train_ds.frames = None
     train_feats, val_feats, flip_feats = feats.get("train"), feats.get("val"), feats.get("train_flip")
     autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.startswith("cuda") else torch.autocast("cpu", enabled=False)
 

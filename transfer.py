@@ -342,11 +342,12 @@ if __name__ == "__main__":
     # --- data ---------------------------------------------------------------------------------
     data_dir = args.data or ckpt["data"]
     try:
-        train_ds, val_ds, eval_ds = (D.Dataset(data_dir, sp) for sp in ("train", "val", args.split))
+        # The policy reads the frozen encoder's features; frames are decoded only if their cache misses.
+        train_ds, val_ds, eval_ds = (D.Dataset(data_dir, sp, load_frames=False) for sp in ("train", "val", args.split))
     except D.DataError as e:
         sys.exit(f"error: {e}")
-    if train_ds.frames.shape[1:3] != (mcfg.img_h, mcfg.img_w):
-        sys.exit(f"error: {data_dir} has {train_ds.frames.shape[1]}x{train_ds.frames.shape[2]} frames but the "
+    if train_ds.frame_shape[1:3] != (mcfg.img_h, mcfg.img_w):
+        sys.exit(f"error: {data_dir} has {train_ds.frame_shape[1]}x{train_ds.frame_shape[2]} frames but the "
                  f"checkpoint's encoder expects {mcfg.img_h}x{mcfg.img_w}: pass the dataset it was trained on (--data)")
     if train_ds.meta["settings_hash"] != ckpt["data_hash"]:
         print(f"note: training on {data_dir} ({train_ds.meta['settings_hash']}); the world model was trained on "
@@ -360,7 +361,7 @@ if __name__ == "__main__":
     # --- the frozen encoder's features, once (cached under <data>/cache, shared with train.py) --
     t0 = time.time()
     cache = os.path.join(data_dir, "cache")
-    feats = {sp: T_.encode_frames(wm, ds.frames, device, cache)
+    feats = {sp: T_.encode_frames(wm, ds, device, cache)
              for sp, ds in (("train", train_ds), ("val", val_ds), (args.split, eval_ds))}
     print(f"encoder features in {time.time() - t0:.1f}s (cache {cache})")
 

@@ -114,6 +114,21 @@ def test_camera_geometry():
     assert abs(cam.ground[v, u, 0] - 10.0) < 1.0 and abs(cam.ground[v, u, 1]) < 0.2
 
 
+def test_ground_pixels_are_texel_or_grass_through_the_haze():
+    """Camera.render on ground pixels alone: a one-colour texture gives every ground pixel that
+    colour through the distance haze, a pose far off the map gives grass, and the other pixels
+    are the sky and far haze, whatever the pose."""
+    cam = D.Camera(D.CameraConfig(supersample=1))
+    col, grass = np.array([10.0, 200.0, 50.0]), np.array([95.0, 125.0, 60.0])
+    tex = np.broadcast_to(col.astype(np.uint8), (100, 100, 3)).copy()
+    g = cam.is_ground
+    for pose, want in (((0.0, 0.0, 0.4), col), ((1e5, 0.0, 0.0), grass)):   # inside the map's 1 km, far off it
+        img = cam.render(tex, (-500.0, 500.0), 10.0, np.array(pose), np.zeros((0, 10)))
+        ground = (want * cam.fog + cam.haze_fog).astype(np.uint8)           # (H, W, 3)
+        assert np.array_equal(img[g], ground[g])
+        assert np.array_equal(img[~g], cam.background.astype(np.uint8)[~g]) and g.mean() > 0.5 and (~g).any()
+
+
 def test_mirrored_view_is_the_mirrored_world():
     """train.py --mirror flips frames left-right and motion Y -> -Y: that is only right if the
     camera's view of the mirrored world (ground texture, boxes and pose mirrored in Y) is the

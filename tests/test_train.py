@@ -211,6 +211,31 @@ def test_mirrored_samples_flip_frames_features_and_motion(tiny_data):
     assert not torch.allclose(TR.encode_frames(model, frames, "cpu").flip(2), want, atol=1e-3)  # not equivariant
 
 
+def test_lazy_frames_decode_on_demand_and_hit_the_same_feature_cache(tiny_data, tmp_path):
+    """A split opened with load_frames=False (what train.py and transfer.py do) decodes the frames
+    asked for, equal to the eager split's; encode_frames on it finds the cache the eager frames
+    wrote (the same key, from every 97th frame), loads it memory-mapped with the same values,
+    and without a cache encodes the same features chunk by chunk; a corrupt frame is named."""
+    import shutil
+    eager, lazy = D.Dataset(tiny_data, "train"), D.Dataset(tiny_data, "train", load_frames=False)
+    assert lazy.frames is None and lazy.frame_shape == eager.frames.shape == eager.frame_shape
+    idx = np.random.default_rng(0).integers(0, len(eager.frames), 9)
+    assert np.array_equal(lazy.read_frames(idx), eager.frames[idx])
+    model = WorldModel(ModelConfig(img_h=eager.frames.shape[1], img_w=eager.frames.shape[2]))
+    cache = str(tmp_path / "cache")
+    want = TR.encode_frames(model, eager.frames, "cpu", cache)             # computed, then cached
+    got = TR.encode_frames(model, lazy, "cpu", cache)                      # the cache hit
+    assert len(os.listdir(cache)) == 1 and torch.equal(got, want)
+    assert torch.equal(TR.encode_frames(model, lazy, "cpu", chunk=7), TR.encode_frames(model, eager.frames, "cpu", chunk=7))
+    bad = str(tmp_path / "bad")
+    shutil.copytree(tiny_data, bad)
+    broken = D.Dataset(bad, "train", load_frames=False)
+    with open(broken.frame_files[-1], "wb") as fh:
+        fh.write(b"not a png")
+    with pytest.raises(D.DataError, match="corrupt.*rebuild"):
+        broken.read_frames([len(broken.frame_files) - 1])
+
+
 def test_short_run_lowers_loss(tiny_data, tmp_path):
     out = str(tmp_path)
     run_train(tiny_data, out, "--max-steps", "30", "--name", "r", "--lr", "3e-3")
