@@ -541,7 +541,7 @@ class Camera:
         ix = np.clip(((wx - bounds[0]) / res).astype(np.int64), 0, n - 1)
         iy = np.clip(((wy - bounds[0]) / res).astype(np.int64), 0, n - 1)
         inside = (wx > bounds[0]) & (wx < bounds[1]) & (wy > bounds[0]) & (wy < bounds[1])
-        ground = tex.reshape(-1, 3)[iy * n + ix]                          # (n_ground, 3) uint8 texels
+        ground = tex.reshape(-1, 3)[iy * tex.shape[1] + ix]               # (n_ground, 3) texels: tex[iy, ix]
         ground[~inside] = (95, 125, 60)                                   # grass beyond the map's edge
         ground = ground * self.ground_fog + self.ground_haze_fog          # distance haze, float64
         img = self.background_u8.copy()                                   # sky and far haze
@@ -1077,7 +1077,8 @@ def build_dataset(out, cfg: DataConfig, workers=2, force=False, verbose=True, ma
 
 class Dataset:
     """A split on disk as arrays.
-      frames (n_frames, H, W, 3) uint8 | win (S, 12) frame index of each window frame
+      frames (n_frames, H, W, 3) uint8, or None with load_frames=False (then read_frames(idx) decodes
+      frames[idx]; frame_files and frame_shape are there either way) | win (S, 12) frame index of each window frame
       poses (S, 12, 3) in the current ego frame (P_t = 0 at index K) | actions (S, 11, 3)
       command (S,) 0 left / 1 straight / 2 right | log_id (S,) | t10 (S,) 10 Hz index of t
       prev (S,) the scene 0.5 s earlier in the same log, or -1 (EC needs it)"""

@@ -19,7 +19,9 @@
 # 44 min (the three baselines' training dominates); the main rows ~40 min a seed (training
 # 18-21 min, three 660-scene plans ~7 min each); the default on the matched scenes 0.4 min;
 # candidate sweep 15.5 min; transfer 2.6 + 5 min a seed (random, pretrained arm); bench
-# 3.5 min. SEEDS=1: ~2 h; SEEDS=3: ~3.5 h.
+# 3.5 min. SEEDS=1: ~2 h; SEEDS=3: ~3.5 h. (Since that pass the build takes ~3.5 min, and each
+# training and transfer run starts ~1 min sooner: it no longer decodes the frames once their
+# features are cached. ~15 min less in all for SEEDS=3; not re-timed.)
 #
 # Resumable: the ~3.5 h of SEEDS=3 rarely fit one sitting, so rerunning the script after an
 # interruption (Ctrl-C, a crash, a closed laptop) picks up where it stopped. A step whose output

@@ -97,6 +97,9 @@ def test_counterfactual_futures_are_true_renders(tmp_path):
         for k in (0, D.F - 1):
             fresh = ds.render(i, ds.cf_poses[j, D.K + 1 + k][None], k + 1)[0]
             assert np.array_equal(fresh, ds.frames[ds.cf_win[j, D.K + 1 + k]])
+    # opened lazily (train.py), the logged and counterfactual frames decode in the same order
+    lazy = D.Dataset(root, "train", load_frames=False)
+    assert np.array_equal(lazy.read_frames(np.arange(lazy.frame_shape[0])), ds.frames)
     # the counterfactual settings are part of the hash only when counterfactuals are on
     assert D.DataConfig(counterfactual_explore=0.1).settings_hash() == D.DataConfig().settings_hash()
     assert cfg.settings_hash() != D.DataConfig(**{**cfg.__dict__, "counterfactual_explore": 0.1}).settings_hash()
