@@ -671,10 +671,13 @@ if __name__ == "__main__":
         cache = os.path.join(args.data, "cache")
         if ddp and not master:
             dist.barrier()                      # rank 0 computes and caches the features first
-        feats = {"train": encode_frames(raw_model, train_ds, device, cache),
-                 "val": encode_frames(raw_model, val_ds, device, cache)}
-        if args.mirror > 0:
-            feats["train_flip"] = encode_frames(raw_model, train_ds, device, cache, mirror=True)
+        try:                                    # a frame that does not decode is a DataError
+            feats = {"train": encode_frames(raw_model, train_ds, device, cache),
+                     "val": encode_frames(raw_model, val_ds, device, cache)}
+            if args.mirror > 0:
+                feats["train_flip"] = encode_frames(raw_model, train_ds, device, cache, mirror=True)
+        except D.DataError as e:
+            sys.exit(f"error: {e}")
         if ddp and master:
             dist.barrier()
         n_enc = train_ds.frame_shape[0] * (2 if args.mirror > 0 else 1) + val_ds.frame_shape[0]

@@ -361,8 +361,11 @@ if __name__ == "__main__":
     # --- the frozen encoder's features, once (cached under <data>/cache, shared with train.py) --
     t0 = time.time()
     cache = os.path.join(data_dir, "cache")
-    feats = {sp: T_.encode_frames(wm, ds, device, cache)
-             for sp, ds in (("train", train_ds), ("val", val_ds), (args.split, eval_ds))}
+    try:                                        # a frame that does not decode is a DataError
+        feats = {sp: T_.encode_frames(wm, ds, device, cache)
+                 for sp, ds in (("train", train_ds), ("val", val_ds), (args.split, eval_ds))}
+    except D.DataError as e:
+        sys.exit(f"error: {e}")
     print(f"encoder features in {time.time() - t0:.1f}s (cache {cache})")
 
     # --- one run per seed ------------------------------------------------------------------------

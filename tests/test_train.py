@@ -211,7 +211,7 @@ def test_mirrored_samples_flip_frames_features_and_motion(tiny_data):
     assert not torch.allclose(TR.encode_frames(model, frames, "cpu").flip(2), want, atol=1e-3)  # not equivariant
 
 
-def test_lazy_frames_decode_on_demand_and_hit_the_same_feature_cache(tiny_data, tmp_path):
+def test_lazy_frames_decode_on_demand_and_hit_the_same_feature_cache(tiny_data, tmp_path, script_error):
     """A split opened with load_frames=False (what train.py and transfer.py do) decodes the frames
     asked for, equal to the eager split's; encode_frames on it finds the cache the eager frames
     wrote (the same key, from every 97th frame), loads it memory-mapped with the same values,
@@ -234,6 +234,9 @@ def test_lazy_frames_decode_on_demand_and_hit_the_same_feature_cache(tiny_data, 
         fh.write(b"not a png")
     with pytest.raises(D.DataError, match="corrupt.*rebuild"):
         broken.read_frames([len(broken.frame_files) - 1])
+    shutil.rmtree(os.path.join(bad, "cache"), ignore_errors=True)     # a cache miss decodes every frame
+    err = script_error("train.py", "--data", bad, "--out", tmp_path / "runs", "--max-steps", "1")
+    assert "corrupt" in err and broken.frame_files[-1] in err and "--force" in err
 
 
 def test_short_run_lowers_loss(tiny_data, tmp_path):
