@@ -1095,7 +1095,7 @@ class Dataset:
             raise DataError(f"unknown split {split!r}: use one of {sorted(self.meta['logs'])}")
         self.root, self.split = root, split
         self.cfg = _cfg_from_dict(self.meta["config"])
-        self.logs, frames, win, poses, command, log_id, t10, prev = [], [], [], [], [], [], [], []
+        self.logs, win, poses, command, log_id, t10, prev = [], [], [], [], [], [], []
         cf_win, cf_poses, cf_frames_files, frame_files = [], [], [], []
         n_frames = 0
         for li, name in enumerate(self.meta["logs"][split]):
@@ -1113,9 +1113,6 @@ class Dataset:
                                 f"{T2}; rebuild with `python data.py --out {root} --force`")
             self.logs.append(log)
             frame_files += [os.path.join(d, "frames", f) for f in files]
-            if load_frames:
-                frames.append(np.stack([np.asarray(Image.open(os.path.join(d, "frames", f)).convert("RGB"))
-                                        for f in files]))
             ego2 = log["ego"][::STEP]                                          # (T2, 3) world poses
             for s0 in range(T2 - WINDOW + 1):
                 cur = s0 + K
@@ -1145,20 +1142,18 @@ class Dataset:
             cw[cw < 0] = n_frames - cw[cw < 0] - 1                                 # -(j+1) -> n_frames + j
             self.cf_win, self.cf_poses = cw, np.array(cf_poses)
             self.cf_actions = actions_from_poses(self.cf_poses)
-            if load_frames:
-                frames.append(np.stack([np.asarray(Image.open(f).convert("RGB")) for f in cf_frames_files]))
         else:
             self.cf_win = np.zeros((0, WINDOW), int)
             self.cf_poses = self.cf_actions = np.zeros((0, WINDOW, 3))
-        self.frames = np.concatenate(frames) if load_frames else None
         # The PNG of every frame, in self.frames' order (the logged frames, then the counterfactual
         # futures). With load_frames=False nothing is decoded here: read_frames decodes the frames
         # a caller asks for. train.py and transfer.py open the splits that way, since once the
         # frozen encoder's features are cached they need every 97th frame only (the cache's key);
         # decoding all 53k frames of the default training split costs ~40 s per run.
-        self.frame_files = frame_files + cf_frames_files
-        first = self.frames[:1] if load_frames else self.read_frames([0])
-        self.frame_shape = (len(self.frame_files), *first.shape[1:])           # (n_frames, H, W, 3)
+        self.frame_files, self.frames = frame_files + cf_frames_files, None
+        decoded = self.read_frames(np.arange(len(self.frame_files)) if load_frames else [0])   # all, or one for the shape
+        self.frames = decoded if load_frames else None                         # (n_frames, H, W, 3) uint8
+        self.frame_shape = (len(self.frame_files), *decoded.shape[1:])         # (n_frames, H, W, 3)
         self.command, self.log_id = np.array(command), np.array(log_id)
         self.t10, self.prev = np.array(t10), np.array(prev)
         self._maps, self._worlds = {}, {}

@@ -534,8 +534,7 @@ if __name__ == "__main__":
             dist.barrier()                      # other ranks wait for rank 0 to build the data
         # Only lewm reads frames in training; the others read the frozen encoder's features, so
         # their frames are decoded only if the feature cache misses (encode_frames).
-        lazy = args.model != "lewm"
-        train_ds, val_ds = (D.Dataset(args.data, sp, load_frames=not lazy) for sp in ("train", "val"))
+        train_ds, val_ds = (D.Dataset(args.data, sp, load_frames=args.model == "lewm") for sp in ("train", "val"))
     except D.DataError as e:
         sys.exit(f"error: {e}")
     data_hash = train_ds.meta["settings_hash"]
