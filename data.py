@@ -1150,8 +1150,8 @@ class Dataset:
         # a caller asks for. train.py and transfer.py open the splits that way, since once the
         # frozen encoder's features are cached they need every 97th frame only (the cache's key);
         # decoding all 53k frames of the default training split costs ~40 s per run.
-        self.frame_files, self.frames = frame_files + cf_frames_files, None
-        decoded = self.read_frames(np.arange(len(self.frame_files)) if load_frames else [0])   # all, or one for the shape
+        self.frame_files = frame_files + cf_frames_files
+        decoded = self._decode(np.arange(len(self.frame_files)) if load_frames else [0])   # all, or one for the shape
         self.frames = decoded if load_frames else None                         # (n_frames, H, W, 3) uint8
         self.frame_shape = (len(self.frame_files), *decoded.shape[1:])         # (n_frames, H, W, 3)
         self.command, self.log_id = np.array(command), np.array(log_id)
@@ -1165,10 +1165,12 @@ class Dataset:
         """Frames idx (ints) -> (len(idx), H, W, 3) uint8: frames[idx], decoded from their PNGs when
         the split was opened with load_frames=False."""
         idx = np.asarray(idx, dtype=np.int64).reshape(-1)
-        if self.frames is not None:
-            return self.frames[idx]
+        return self.frames[idx] if self.frames is not None else self._decode(idx)
+
+    def _decode(self, idx):
+        """Frames idx decoded from their PNGs; a file that does not decode is a DataError naming it."""
         out = []
-        for j in idx:
+        for j in np.asarray(idx, dtype=np.int64).reshape(-1):
             try:
                 out.append(np.asarray(Image.open(self.frame_files[j]).convert("RGB")))
             except (OSError, ValueError) as e:
