@@ -372,8 +372,13 @@ def parse_args(argv=None):
     ap.add_argument("--model", default="ad-e2e-jepa", help="ad-e2e-jepa | jepa-wm | dino-wm | lewm")
     ap.add_argument("--rollout", action="store_true", help="Eq. 12: teacher forcing over F windows + rollout losses")
     ap.add_argument("--warm-steps", type=int, default=None,
-                    help=f"with --rollout: single-step steps (batch 64, peak LR 1e-3, the default's recipe) before "
-                         f"the rollout phase; default {DEFAULT_STEPS}, 0 = rollout loss from the first step (README Training)")
+                    help=f"with --rollout: single-step steps (the default's recipe: batch --warm-batch-size, peak LR "
+                         f"1e-3*sqrt(batch/64)) before the rollout phase; default {DEFAULT_STEPS}, 0 = rollout loss "
+                         f"from the first step (README Training)")
+    ap.add_argument("--warm-batch-size", type=int, default=64,
+                    help="with --rollout: the warm start's global batch (default 64, as `python train.py`); its "
+                         "peak LR follows it as sqrt(batch/64), so --warm-steps 6000 --warm-batch-size 32 is "
+                         "`python train.py --batch-size 32 --max-steps 6000` (README Training)")
     ap.add_argument("--no-sigreg", action="store_true", help="ablation: lambda = 0")
     ap.add_argument("--counterfactual", action="store_true",
                     help="also train on the dataset's counterfactual windows (not in the paper; see README)")
@@ -488,8 +493,8 @@ if __name__ == "__main__":
                  f"{args.batch_size // world}; lower them or raise --batch-size")
     if args.batch_size % world:
         sys.exit(f"error: --batch-size {args.batch_size} is not divisible by the {world} processes")
-    # The rollout recipe on a CPU budget: WARM_STEPS single-step steps (exactly `python train.py`
-    # with the default settings), then a fresh optimizer and LR schedule for the rollout phase
+    # The rollout recipe on a CPU budget: WARM_STEPS single-step steps (exactly `python train.py
+    # --batch-size B` with --warm-batch-size B, the default settings at B = 64), then a fresh optimizer and LR schedule for the rollout phase
     # (--max-steps, --lr, --batch-size). Measured: in the same ~20 min it plans far better than
     # the rollout loss from scratch (README Findings). --init (another run's weights) replaces it.
     if args.warm_steps is not None and args.warm_steps < 0:
@@ -499,6 +504,11 @@ if __name__ == "__main__":
     if args.warm_steps and args.init:
         sys.exit("error: --warm-steps and --init conflict: --init already starts from trained weights "
                  "(pass --warm-steps 0)")
+    if args.warm_batch_size != 64 and not (args.rollout and args.warm_steps != 0 and not args.init):
+        sys.exit("error: --warm-batch-size is the batch of --rollout's single-step warm start, which this run "
+                 "does not have (no --rollout, --warm-steps 0 or --init): drop it, or set --batch-size instead")
+    if args.warm_batch_size < 1:
+        sys.exit(f"error: --warm-batch-size {args.warm_batch_size} must be >= 1")
     warm = 0 if (not args.rollout or args.init) else (DEFAULT_STEPS if args.warm_steps is None else args.warm_steps)
     cfg = dict(model=args.model, rollout=args.rollout, sigreg_weight=0.0 if args.no_sigreg else args.sigreg_weight,
                batch_size=args.batch_size,
@@ -509,11 +519,14 @@ if __name__ == "__main__":
                target_grad=args.target_grad, encoder=args.encoder, init=args.init, warm_steps=warm,
                rank_weight=args.rank_weight, rank_negatives=args.rank_negatives, rank_temp=args.rank_temp,
                rank_hard=args.rank_hard, rank_horizon=args.rank_horizon, rank_every=args.rank_every,
-               mirror=args.mirror)
-    # The warm-start phase's settings: the single-step default's (no-op when warm_steps = 0).
-    cfg_warm = dict(cfg, rollout=False, batch_size=64, max_steps=warm, lr=1e-3, warmup_steps=100)
-    if warm and 64 % world:
-        sys.exit(f"error: the warm-start phase's batch 64 is not divisible by the {world} processes")
+               mirror=args.mirror, warm_batch_size=args.warm_batch_size)
+    # The warm-start phase's settings: `python train.py --batch-size B --max-steps warm`'s, the
+    # single-step default's at B = 64 (no-op when warm_steps = 0).
+    wb = args.warm_batch_size
+    cfg_warm = dict(cfg, rollout=False, batch_size=wb, max_steps=warm, lr=1e-3 * math.sqrt(wb / 64), warmup_steps=100)
+    if warm and wb % world:
+        sys.exit(f"error: the warm-start phase's batch {wb} is not divisible by the {world} processes: "
+                 f"set --warm-batch-size to a multiple of {world}")
     run = args.name or (args.model + ("-rollout" if args.rollout else "") + ("-nosigreg" if args.no_sigreg else "")
                        + ("-cf" if args.counterfactual else ""))
     run_dir = os.path.join(args.out, run)
@@ -589,7 +602,8 @@ if __name__ == "__main__":
         # key that checkpoints made before it existed lack (the ranking term, --mirror: off).
         same = dict.fromkeys(("model", "rollout", "sigreg_weight", "batch_size", "max_steps", "lr", "seed", "encoder",
                               "init", "warm_steps"))
-        same.update(rank_weight=0.0, rank_negatives=3, rank_hard=0, rank_temp=0.1, rank_horizon=F, rank_every=1, mirror=0.0)
+        same.update(rank_weight=0.0, rank_negatives=3, rank_hard=0, rank_temp=0.1, rank_horizon=F, rank_every=1, mirror=0.0,
+                    warm_batch_size=64)
         for k, old in same.items():
             if ckpt["config"].get(k, old) != cfg[k]:
                 sys.exit(f"error: --resume with {k}={cfg[k]!r} but the checkpoint was made with {k}="

@@ -252,9 +252,11 @@ def test_warm_start_equals_init_chain_and_resumes(tiny_data, tmp_path, script_er
     """--rollout's warm start (single-step phase, then a fresh optimizer and schedule) equals
     a single-step run followed by a separate --rollout --init run; and a run interrupted twice,
     exactly at the phase boundary and then inside the rollout phase, resumes to the same losses
-    and weights as the uninterrupted one (an interrupted run loses nothing but the time)."""
+    and weights as the uninterrupted one (an interrupted run loses nothing but the time).
+    --warm-batch-size 16 (not the default 64): the warm start is then `python train.py
+    --batch-size 16`, its peak LR scaled to 1e-3 * sqrt(16/64) like that run's default."""
     out = str(tmp_path)
-    both = ["--rollout", "--warm-steps", "3", "--max-steps", "4"]
+    both = ["--rollout", "--warm-steps", "3", "--max-steps", "4", "--warm-batch-size", "16"]
     run_train(tiny_data, out, *both, "--name", "both")
     run_train(tiny_data, out, *both, "--name", "cut", "--stop-at-step", "3")
     run_train(tiny_data, out, *both, "--name", "cut", "--resume", "--stop-at-step", "5")
@@ -266,8 +268,9 @@ def test_warm_start_equals_init_chain_and_resumes(tiny_data, tmp_path, script_er
                                          "--warmup-steps", "2", *both, "--name", "cut", "--resume", "--rank-weight", "0.3")
     assert "mirror" in script_error("train.py", "--data", tiny_data, "--out", out, "--batch-size", "8",
                                     "--warmup-steps", "2", *both, "--name", "cut", "--resume", "--mirror", "0.5")
-    run_train(tiny_data, out, "--max-steps", "3", "--batch-size", "64", "--lr", "1e-3", "--warmup-steps", "100",
-              "--name", "single")
+    assert "warm_batch_size" in script_error("train.py", "--data", tiny_data, "--out", out, "--batch-size", "8",
+                                             "--warmup-steps", "2", *both[:-1], "32", "--name", "cut", "--resume")
+    run_train(tiny_data, out, "--max-steps", "3", "--batch-size", "16", "--warmup-steps", "100", "--name", "single")
     run_train(tiny_data, out, "--rollout", "--max-steps", "4", "--lr", "3e-4", "--name", "chained",
               "--init", os.path.join(out, "single", "ckpt.pt"))
     a, b, c = history(out, "both"), history(out, "cut"), history(out, "chained")
@@ -316,6 +319,8 @@ def test_init_starts_from_another_runs_weights(tiny_data, tiny_ckpt, tmp_path, s
     assert "pass --model ad-e2e-jepa" in script_error("train.py", "--model", "lewm", "--init", a_ckpt,
                                                       "--data", tiny_data, "--out", out, "--name", "d")
     assert "add --rollout" in script_error("train.py", "--warm-steps", "5", "--data", tiny_data, "--out", out, "--name", "e")
+    assert "--warm-batch-size is the batch" in script_error("train.py", "--warm-batch-size", "32", "--data", tiny_data,
+                                                             "--out", out, "--name", "e")
 
 
 def test_init_on_other_data_keeps_the_init_action_statistics(tiny_ckpt, tmp_path, script_error):
