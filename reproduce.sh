@@ -45,6 +45,14 @@ OUT=${OUT:-out/repro}
 DEFAULT_TRAIN_MAPS=72
 TRAIN_MAPS=${TRAIN_MAPS:-$DEFAULT_TRAIN_MAPS}
 STEPS=${STEPS:-3000}
+# BATCH: the single-step rows' batch (train.py --batch-size; their peak LR follows as
+# 1e-3*sqrt(BATCH/64)), which is also the rollout rows' warm start (the --init chain below is
+# `train.py --rollout --warm-steps STEPS --warm-batch-size BATCH`); RANK: ranking-term flags for
+# the rollout rows' phase (train.py --rank-weight ...; README "Training"). The best 72-map recipe
+# measured, over the 30-minute cap from nothing on the hosts seen:
+#   BATCH=32 STEPS=6000 RANK="--rank-weight 0.6 --rank-every 2" OUT=out/repro-stack bash reproduce.sh
+BATCH=${BATCH:-64}
+read -r -a RANK <<< "${RANK-}"
 # Its own data folder per recipe (data.py rebuilds a folder whose settings differ, so pointing
 # this at another recipe's folder would overwrite it); the default maps' folder is train.py's
 # default data/toy, so that the quick start's build is reused.
@@ -61,6 +69,9 @@ read -r -a PLAN <<< "${PLAN-$PLAN_RESULTS}"
 knobs="BASE_STEPS=$BASE_STEPS PLAN_DENSE=$PLAN_DENSE SWEEP_SCENES=$SWEEP_SCENES"
 [[ "${PLAN[*]-}" == "$PLAN_RESULTS" ]] || knobs="$knobs PLAN=${PLAN[*]-}"   # recorded when not the default
 knobs="$knobs TRAIN_MAPS=$TRAIN_MAPS STEPS=$STEPS"
+# recorded only when not the default, so that the folders made before these knobs stay valid
+[[ "$BATCH" == 64 ]] || knobs="$knobs BATCH=$BATCH"
+[[ ${#RANK[@]} == 0 ]] || knobs="$knobs RANK=${RANK[*]}"
 if [[ -f "$OUT/knobs" ]]; then
   was=$(cat "$OUT/knobs")
   # A folder made before these two knobs existed (or when they were recorded only if changed)
@@ -97,11 +108,12 @@ for m in lewm dino-wm jepa-wm ad-e2e-jepa; do
 done
 # Table 1 main rows and the SIGReg ablation, SEEDS seeds each, the whole test split.
 for seed in $(seq 0 $((SEEDS - 1))); do
-  train "ad-e2e-jepa-s$seed" --max-steps "$STEPS" --seed "$seed"
-  # `train.py --rollout --warm-steps $STEPS` = the single-step run above + 500 rollout steps;
-  # --init reuses that run instead of training its warm-start steps again (bit-identical, tested).
+  train "ad-e2e-jepa-s$seed" --max-steps "$STEPS" --batch-size "$BATCH" --seed "$seed"
+  # `train.py --rollout --warm-steps $STEPS --warm-batch-size $BATCH` = the single-step run above
+  # + 500 rollout steps; --init reuses that run instead of training its warm-start steps again
+  # (bit-identical, tested).
   train "ad-e2e-jepa-rollout-s$seed" --rollout --init "$OUT/ad-e2e-jepa-s$seed/ckpt.pt" --max-steps 500 --lr 3e-4 \
-    --seed "$seed"
+    --seed "$seed" "${RANK[@]}"
   train "ad-e2e-jepa-nosigreg-s$seed" --no-sigreg --max-steps 500 --eval-interval 250 --seed "$seed"
   for run in ad-e2e-jepa ad-e2e-jepa-rollout ad-e2e-jepa-nosigreg; do
     once "$OUT/$run-s$seed/plan_vocab256_test.json" python plan.py "${PLAN[@]}" --ckpt "$OUT/$run-s$seed/ckpt.pt" --vocab 256

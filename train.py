@@ -494,9 +494,10 @@ if __name__ == "__main__":
     if args.batch_size % world:
         sys.exit(f"error: --batch-size {args.batch_size} is not divisible by the {world} processes")
     # The rollout recipe on a CPU budget: WARM_STEPS single-step steps (exactly `python train.py
-    # --batch-size B` with --warm-batch-size B, the default settings at B = 64), then a fresh optimizer and LR schedule for the rollout phase
-    # (--max-steps, --lr, --batch-size). Measured: in the same ~20 min it plans far better than
-    # the rollout loss from scratch (README Findings). --init (another run's weights) replaces it.
+    # --batch-size B` with --warm-batch-size B, the default settings at B = 64), then a fresh
+    # optimizer and LR schedule for the rollout phase (--max-steps, --lr, --batch-size). Measured:
+    # in the same ~20 min it plans far better than the rollout loss from scratch (README
+    # Findings). --init (another run's weights) replaces it.
     if args.warm_steps is not None and args.warm_steps < 0:
         sys.exit(f"error: --warm-steps {args.warm_steps} must be >= 0")
     if args.warm_steps and not args.rollout:

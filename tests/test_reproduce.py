@@ -134,6 +134,31 @@ def test_recipe_knobs_default_to_the_defaults_and_are_refused_when_changed(tmp_p
     assert flag(next(c for c in calls if flag(c, "--name") == "ad-e2e-jepa-s0"), "--max-steps") == "4500"
 
 
+def test_batch_and_rank_knobs_change_the_main_rows_only(tmp_path):
+    # BATCH / RANK (the stacked recipe of the README's Training section): the single-step rows
+    # train at BATCH, the rollout rows add the RANK flags to their phase; the matched rows and the
+    # SIGReg ablation are untouched. By default the single-step rows train at 64, the rollout rows
+    # have no ranking term, and a folder made with the defaults refuses the knobs.
+    out = tmp_path / "repro"
+    r, calls = run_script(tmp_path, out)
+    assert r.returncode == 0, r.stderr
+    train_calls = {flag(c, "--name"): c for c in calls if c[0] == "train.py"}
+    assert flag(train_calls["ad-e2e-jepa-s0"], "--batch-size") == "64"
+    assert not any("--rank-weight" in c for c in train_calls.values())
+    r, calls = run_script(tmp_path, out, BATCH="32")
+    assert r.returncode != 0 and "BATCH=32" in r.stderr and calls == []
+    rank = "--rank-weight 0.6 --rank-every 2"
+    r, calls = run_script(tmp_path, tmp_path / "stack", BATCH="32", STEPS="6000", RANK=rank)
+    assert r.returncode == 0, r.stderr
+    train_calls = {flag(c, "--name"): c for c in calls if c[0] == "train.py"}
+    single, rollout = train_calls["ad-e2e-jepa-s0"], train_calls["ad-e2e-jepa-rollout-s0"]
+    assert (flag(single, "--batch-size"), flag(single, "--max-steps")) == ("32", "6000")
+    assert f"--seed 0 {rank} " in " ".join(rollout) and flag(rollout, "--init").endswith("ad-e2e-jepa-s0/ckpt.pt")
+    others = [c for n, c in train_calls.items() if n not in ("ad-e2e-jepa-s0", "ad-e2e-jepa-rollout-s0")]
+    assert len(others) == 5 and not any("--rank-weight" in c or flag(c, "--batch-size") == "32" for c in others)
+    assert (tmp_path / "stack" / "knobs").read_text().endswith(f"STEPS=6000 BATCH=32 RANK={rank}\n")
+
+
 def test_a_folder_from_before_the_recipe_knobs_is_the_24_map_recipe(tmp_path):
     # Folders made when TRAIN_MAPS / STEPS were not recorded (out/repro, the 24-map Results) hold
     # the 24-map, 4500-step recipe: they resume with those knobs and refuse today's defaults.
