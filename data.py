@@ -1168,9 +1168,9 @@ class Dataset:
         return self.frames[idx] if self.frames is not None else self._decode(idx)
 
     def _decode(self, idx):
-        """Frames idx decoded from their PNGs; a file that does not decode is a DataError naming it."""
+        """Frames idx (ints) decoded from their PNGs; a file that does not decode is a DataError naming it."""
         out = []
-        for j in np.asarray(idx, dtype=np.int64).reshape(-1):
+        for j in idx:
             try:
                 out.append(np.asarray(Image.open(self.frame_files[j]).convert("RGB")))
             except (OSError, ValueError) as e:

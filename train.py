@@ -365,6 +365,15 @@ def plot_curves(history, path):
 # The single-step schedule's default length, which is also --rollout's warm start (README
 # "Training": chosen from the planning-vs-budget table; reproduce.sh's STEPS defaults to it).
 DEFAULT_STEPS = 3000
+# The single-step default's batch, which is also the batch the peak LR is quoted at.
+DEFAULT_BATCH = 64
+
+
+def peak_lr(batch):
+    """The default peak LR at a global batch: 1e-3 * sqrt(batch / 64) (LR ~ sqrt(batch), the paper's
+    scaling). One function for the single-step run and --rollout's warm start, so that the warm
+    start at --warm-batch-size B is `python train.py --batch-size B` by construction."""
+    return 1e-3 * math.sqrt(batch / DEFAULT_BATCH)
 
 
 def parse_args(argv=None):
@@ -375,7 +384,7 @@ def parse_args(argv=None):
                     help=f"with --rollout: single-step steps (the default's recipe: batch --warm-batch-size, peak LR "
                          f"1e-3*sqrt(batch/64)) before the rollout phase; default {DEFAULT_STEPS}, 0 = rollout loss "
                          f"from the first step (README Training)")
-    ap.add_argument("--warm-batch-size", type=int, default=64,
+    ap.add_argument("--warm-batch-size", type=int, default=DEFAULT_BATCH,
                     help="with --rollout: the warm start's global batch (default 64, as `python train.py`); its "
                          "peak LR follows it as sqrt(batch/64), so --warm-steps 6000 --warm-batch-size 32 is "
                          "`python train.py --batch-size 32 --max-steps 6000` (README Training)")
@@ -486,7 +495,7 @@ if __name__ == "__main__":
     if not 0.0 <= args.mirror <= 1.0:
         sys.exit(f"error: --mirror {args.mirror} is the fraction of mirrored training samples: give 0..1")
     if args.batch_size is None:                 # a rollout sample costs ~8x a single-step one
-        args.batch_size = 32 if args.rollout else 64
+        args.batch_size = 32 if args.rollout else DEFAULT_BATCH
     if args.rank_weight > 0 and args.rank_negatives - args.rank_hard >= args.batch_size // world:
         sys.exit(f"error: {args.rank_negatives - args.rank_hard} in-batch negatives (--rank-negatives minus "
                  f"--rank-hard) need a larger batch: they are other samples of each process's batch of "
@@ -505,7 +514,7 @@ if __name__ == "__main__":
     if args.warm_steps and args.init:
         sys.exit("error: --warm-steps and --init conflict: --init already starts from trained weights "
                  "(pass --warm-steps 0)")
-    if args.warm_batch_size != 64 and not (args.rollout and args.warm_steps != 0 and not args.init):
+    if args.warm_batch_size != DEFAULT_BATCH and not (args.rollout and args.warm_steps != 0 and not args.init):
         sys.exit("error: --warm-batch-size is the batch of --rollout's single-step warm start, which this run "
                  "does not have (no --rollout, --warm-steps 0 or --init): drop it, or set --batch-size instead")
     if args.warm_batch_size < 1:
@@ -514,7 +523,7 @@ if __name__ == "__main__":
     cfg = dict(model=args.model, rollout=args.rollout, sigreg_weight=0.0 if args.no_sigreg else args.sigreg_weight,
                batch_size=args.batch_size,
                max_steps=args.max_steps or ((500 if warm else 1000) if args.rollout else DEFAULT_STEPS),
-               lr=args.lr or (3e-4 if warm else 1e-3 * math.sqrt(args.batch_size / 64)), warmup_steps=args.warmup_steps,
+               lr=args.lr or (3e-4 if warm else peak_lr(args.batch_size)), warmup_steps=args.warmup_steps,
                weight_decay=args.weight_decay, grad_clip=args.grad_clip, seed=args.seed,
                sigreg_directions=args.sigreg_directions, counterfactual=args.counterfactual,
                target_grad=args.target_grad, encoder=args.encoder, init=args.init, warm_steps=warm,
@@ -524,7 +533,7 @@ if __name__ == "__main__":
     # The warm-start phase's settings: `python train.py --batch-size B --max-steps warm`'s, the
     # single-step default's at B = 64 (no-op when warm_steps = 0).
     wb = args.warm_batch_size
-    cfg_warm = dict(cfg, rollout=False, batch_size=wb, max_steps=warm, lr=1e-3 * math.sqrt(wb / 64), warmup_steps=100)
+    cfg_warm = dict(cfg, rollout=False, batch_size=wb, max_steps=warm, lr=peak_lr(wb), warmup_steps=100)
     if warm and wb % world:
         sys.exit(f"error: the warm-start phase's batch {wb} is not divisible by the {world} processes: "
                  f"set --warm-batch-size to a multiple of {world}")
@@ -604,7 +613,7 @@ if __name__ == "__main__":
         same = dict.fromkeys(("model", "rollout", "sigreg_weight", "batch_size", "max_steps", "lr", "seed", "encoder",
                               "init", "warm_steps"))
         same.update(rank_weight=0.0, rank_negatives=3, rank_hard=0, rank_temp=0.1, rank_horizon=F, rank_every=1, mirror=0.0,
-                    warm_batch_size=64)
+                    warm_batch_size=DEFAULT_BATCH)
         for k, old in same.items():
             if ckpt["config"].get(k, old) != cfg[k]:
                 sys.exit(f"error: --resume with {k}={cfg[k]!r} but the checkpoint was made with {k}="
