@@ -17,7 +17,7 @@ shared and noisy: compare ratios measured together, not numbers from different r
   * achieved FLOP/s of the rollout (analytic FLOPs of the rollout that ran / time) and of a
     training step.
   * the ranking term's wrong futures (train.py --rank-weight): their rollout with and without the
-    shared context.
+    shared context; SIGReg's trig sums in cache-sized chunks against the whole tensor at once.
   * peak memory (max RSS on CPU, max allocated on CUDA).
   * --compile: the same planner with a torch.compile'd predictor (plan.py --compile), same run;
     --profile: the eager rollout's self time per aten op (where the time goes);
@@ -229,6 +229,23 @@ def main():
                         mfu_fp32=flops / t / 1e9 / peak)
     print(f"  train step (batch {B}, single-step): {t * 1e3:.0f} ms, {B / t:.0f} samples/s, predictor "
           f"{flops / t / 1e9:.1f} GFLOP/s ({100 * flops / t / 1e9 / peak:.1f} % of fp32 matmul)")
+    # --- SIGReg's trig sums (sigreg._TrigSums), forward + backward at the single-step default's shape:
+    # L = (K+2) * 8 patch locations = 40 groups of B = 64 samples on M = 256 directions, in the chunks
+    # of groups that stay in a CPU's cache (sigreg.group_chunk) against the whole tensor at once.
+    import sigreg as SG
+    xs = torch.randn((D.K + 2) * 8, B, 256, device=dev, requires_grad=True)
+    up, tk = torch.randn(2, xs.shape[0], 256, len(sig.t), device=dev), sig.t.to(dev)
+
+    def trig_sums(rows):
+        def run():
+            xs.grad = None
+            (SG._TrigSums.apply(xs, tk, rows) * up).sum().backward()
+        return run
+    rows = SG.group_chunk(xs)
+    t_ch, t_whole, ratio = alternate(trig_sums(rows), trig_sums(xs.shape[0]), 2 * args.reps, sync)
+    res["sigreg_trig_sums"] = dict(shape=list(xs.shape), rows=rows, chunked_s=t_ch, whole_s=t_whole, speedup=ratio)
+    print(f"  SIGReg trig sums {tuple(xs.shape)}, forward + backward: {t_ch * 1e3:.1f} ms in chunks of {rows} groups, "
+          f"{t_whole * 1e3:.1f} ms whole (paired speedup {ratio:.2f}x)")
     # --- the ranking term's wrong futures (train.py --rank-weight): forward + backward of their rollout,
     # B = 32 samples x M = 3 (the defaults), each sample's context shared by its M rows
     # (shared_context, as ranking_loss runs it) against one copy of the context per row.

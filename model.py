@@ -148,6 +148,27 @@ def rotate(x, C, S, perm, x_sw=None):
     return x * C.to(x.dtype) + x_sw * S.to(x.dtype)
 
 
+class SwapPairs(torch.autograd.Function):
+    """x[..., perm] for rope_tables' pair swap perm, on x's first len(perm) columns (training's RoPE).
+    Autograd's backward of a gather is a scatter-add into zeros (index_put with accumulate, which
+    runs serially on CPU: ~7 % of a rollout training step). The swap is its own inverse (perm[perm]
+    is the identity), so the backward is the same gather, g[..., perm], into the first len(perm)
+    columns of a zero gradient: the same values (each entry receives exactly one term)."""
+
+    @staticmethod
+    def forward(ctx, x, perm):
+        ctx.save_for_backward(perm)
+        ctx.width = x.shape[-1]
+        return x[..., perm]
+
+    @staticmethod
+    def backward(ctx, g):                                   # g (..., len(perm))
+        perm, = ctx.saved_tensors
+        gx = g.new_zeros(*g.shape[:-1], ctx.width)
+        gx[..., :len(perm)] = g[..., perm]
+        return gx, None
+
+
 def rope_tables(cos, sin, head_dim):
     """Full-width tables so that rope(x) = x * C + x[..., perm] * S (one gather, no stacks):
     C (L, head_dim) holds cos on both dims of a pair (1 on unrotated dims), S holds -sin on the
@@ -200,7 +221,7 @@ class Attention(nn.Module):
             C, S, perm = rope  # (L, 2D), (L, 2D), (2D,): tile_rope's tables for q's and k's 2H heads side by side
             if torch.is_grad_enabled():
                 qkv = self.qkv(x)  # (B, L, 3D)
-                qk_sw = qkv[..., perm]  # (B, L, 2D): q | k with each rotation pair swapped
+                qk_sw = SwapPairs.apply(qkv, perm)  # (B, L, 2D): q | k with each rotation pair swapped
             else:
                 # Inference (the planner). RoPE's gather was the costliest single op of a rollout on
                 # CPU (~20 % of it; bench.py --profile). But qk[..., perm] = (P W_qk) x + P b_qk is

@@ -39,6 +39,20 @@ def epps_pulley_weights(knots=17, t_max=3.0):
     return t.float(), w.float()
 
 
+# On a CPU the knot loop below is memory-bound: each knot makes a few passes over an (L, B, M)
+# tensor (2.6 MB at train.py's L = 40 groups, B = 64, M = 256), more than a core's L2 cache holds.
+# Running it over chunks of groups that fit (~CPU_CHUNK elements) does the same arithmetic on every
+# element in the same order -- bit-identical values and gradients -- ~2x faster on 2 CPU cores
+# (python bench.py, its SIGReg row). A GPU takes the whole tensor at once: more chunks, more launches.
+CPU_CHUNK = 2**17
+
+
+def group_chunk(x):
+    """Groups per chunk for x (L, B, M): all L off the CPU, else ~CPU_CHUNK elements' worth."""
+    L, B, M = x.shape
+    return L if x.device.type != "cpu" else max(1, CPU_CHUNK // (B * M))
+
+
 class _TrigSums(torch.autograd.Function):
     """sums[:, l, m, k] = sum_b (cos(t_k x_lbm), sin(t_k x_lbm)) for x (L, B, M), t (K,).
 
@@ -48,27 +62,34 @@ class _TrigSums(torch.autograd.Function):
     and write the backward by hand, d/dx cos(t x) = -t sin(t x), d/dx sin(t x) = t cos(t x),
     recomputing cos/sin instead of storing them. Same values and gradients
     (tests/test_sigreg.py checks it against the one-liner), 5-10x faster on CPU.
+    rows: groups per chunk (group_chunk(x) when None); any value gives the same bits.
     """
 
     @staticmethod
-    def forward(ctx, x, t):
+    def forward(ctx, x, t, rows=None):
         ctx.save_for_backward(x, t)
         L, B, M = x.shape
+        ctx.rows = rows = rows or group_chunk(x)
         out = x.new_empty(2, L, M, len(t))
-        for k in range(len(t)):
-            tx = x * t[k]                                   # (L, B, M)
-            out[0, :, :, k] = tx.cos().sum(1)
-            out[1, :, :, k] = tx.sin().sum(1)
+        for a in range(0, L, rows):
+            xs = x[a:a + rows]                              # (rows, B, M): a cache-sized chunk
+            for k in range(len(t)):
+                tx = xs * t[k]                              # (rows, B, M)
+                out[0, a:a + rows, :, k] = tx.cos().sum(1)
+                out[1, a:a + rows, :, k] = tx.sin().sum(1)
         return out
 
     @staticmethod
     def backward(ctx, g):                                   # g (2, L, M, K)
         x, t = ctx.saved_tensors
+        rows = ctx.rows
         gx = torch.zeros_like(x)
-        for k in range(len(t)):
-            tx = x * t[k]
-            gx += t[k] * (g[1, :, None, :, k] * tx.cos() - g[0, :, None, :, k] * tx.sin())
-        return gx, None
+        for a in range(0, x.shape[0], rows):
+            xs, gs, g_c, g_s = x[a:a + rows], gx[a:a + rows], g[0, a:a + rows, None], g[1, a:a + rows, None]
+            for k in range(len(t)):
+                tx = xs * t[k]                              # (rows, B, M)
+                gs += t[k] * (g_s[..., k] * tx.cos() - g_c[..., k] * tx.sin())   # in place: gx's chunk
+        return gx, None, None
 
 
 def trig_sums_reference(x, t):

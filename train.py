@@ -243,12 +243,17 @@ def encode_frames(model, frames, device, cache_dir=None, chunk=256, mirror=False
             return torch.load(path, mmap=True)
     # Filled in place, chunk by chunk: a list of chunks and a torch.cat would hold every feature
     # twice at the end (at 288 training maps: 2 x 13.7 GB, more than the machine has).
+    # On a CPU the encoder runs 32 frames at a time: their activations then stay in cache (256
+    # frames' MLP activations are 68 MB), ~1.5x faster, and a frame's features do not depend on
+    # the other frames of its batch (the same bits here). A GPU takes the whole chunk.
+    sub = 32 if torch.device(device).type == "cpu" else chunk
     out = None
     for i in range(0, shape[0], chunk):
         x = torch.from_numpy(read(np.arange(i, min(i + chunk, shape[0])))).to(device).permute(0, 3, 1, 2)   # (n, 3, H, W) uint8
         if mirror:
             x = x.flip(-1)                                                        # left <-> right
-        f = model.encode(x[:, None]).squeeze(1).float().cpu()                     # (n, Hp, Wp, D)
+        f = torch.cat([model.encode(x[j:j + sub, None]) for j in range(0, len(x), sub)])   # (n, 1, Hp, Wp, D)
+        f = f.squeeze(1).float().cpu()                                            # (n, Hp, Wp, D)
         if out is None:
             out = torch.empty((shape[0], *f.shape[1:]))                           # (N, Hp, Wp, D)
         out[i:i + len(f)] = f

@@ -13,7 +13,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from model import (SIZES, VARIANTS, Attention, ModelConfig, WorldModel, apply_rope, modulate,  # noqa: E402
-                   rope_angles, rope_tables, tile_rope)
+                   SwapPairs, rope_angles, rope_tables, tile_rope)
 
 
 def tiny(variant="ad-e2e-jepa", **kw):
@@ -124,6 +124,21 @@ def test_inference_rope_fold_equals_the_gather(variant):
         fold = m.predict(z, a)
     torch.testing.assert_close(fold, gather.detach(), rtol=1e-12, atol=1e-12)
     assert not torch.equal(gather.detach(), m.predict(z, a.flip(1)).detach())  # the check can fail
+
+
+def test_swap_pairs_backward_is_the_gather_backward():
+    # Training's RoPE takes q | k's pair-swapped copy with SwapPairs, whose backward is a gather by
+    # the same permutation (it is its own inverse) instead of autograd's scatter-add: the same bits.
+    g = torch.Generator().manual_seed(0)
+    _, _, perm = tile_rope(*rope_tables(*rope_angles(torch.zeros(5, 3), 16), 16), 4)   # 2 heads of q | k
+    assert torch.equal(perm[perm], torch.arange(len(perm))) and not torch.equal(perm, torch.arange(len(perm)))
+    x = torch.randn(3, 5, 96, generator=g, requires_grad=True)                # (B, L, 3D), D = 32
+    up = torch.randn(3, 5, 64, generator=g)
+    y = SwapPairs.apply(x, perm)
+    assert torch.equal(y, x[..., perm])
+    gx, = torch.autograd.grad((y * up).sum(), x)
+    want, = torch.autograd.grad((x[..., perm] * up).sum(), x)
+    assert torch.equal(gx, want) and torch.equal(gx[..., 64:], torch.zeros(3, 5, 32))
 
 
 def test_attention_rotates_every_head_of_q_and_k():

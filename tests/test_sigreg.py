@@ -214,3 +214,20 @@ def test_fused_trig_sums_match_reference():
     gb, = torch.autograd.grad((b * up).sum(), x)
     assert torch.allclose(ga, gb, atol=1e-10)
     assert torch.autograd.gradcheck(lambda v: _TrigSums.apply(v, t.double()), (x[:1, :4, :2].detach().requires_grad_(),))
+
+
+def test_trig_sums_in_cache_sized_chunks_are_bit_identical():
+    # _TrigSums runs over chunks of groups on a CPU (sigreg.group_chunk): the same arithmetic on
+    # every element in the same order, so any chunk size gives the same bits, values and gradients.
+    from sigreg import _TrigSums, epps_pulley_weights, group_chunk
+    g = torch.Generator().manual_seed(0)
+    t, _ = epps_pulley_weights()
+    x = torch.randn(10, 16, 8, generator=g, requires_grad=True)              # float32, as in training
+    up = torch.randn(2, 10, 8, 17, generator=g)
+    outs = []
+    for rows in (10, 3, 1):                                                  # whole, uneven chunks, one group
+        y = _TrigSums.apply(x, t, rows)
+        outs.append((y.detach(), *torch.autograd.grad((y * up).sum(), x)))
+    for y, gx in outs[1:]:
+        assert torch.equal(y, outs[0][0]) and torch.equal(gx, outs[0][1])
+    assert group_chunk(torch.zeros(40, 64, 256)) == 8 and group_chunk(torch.zeros(2, 1024, 1024)) == 1

@@ -227,6 +227,10 @@ def test_lazy_frames_decode_on_demand_and_hit_the_same_feature_cache(tiny_data, 
     got = TR.encode_frames(model, lazy, "cpu", cache)                      # the cache hit
     assert len(os.listdir(cache)) == 1 and torch.equal(got, want)
     assert torch.equal(TR.encode_frames(model, lazy, "cpu", chunk=7), TR.encode_frames(model, eager.frames, "cpu", chunk=7))
+    # chunk 50 runs the encoder on sub-batches of 32 and 18 frames (encode_frames on a CPU): each
+    # frame's features are those of the frame encoded alone
+    alone = torch.cat([model.encode(torch.from_numpy(f).permute(2, 0, 1)[None]) for f in eager.frames[:50]])
+    torch.testing.assert_close(TR.encode_frames(model, eager.frames[:50], "cpu", chunk=50), alone, rtol=1e-5, atol=1e-6)
     bad = str(tmp_path / "bad")
     shutil.copytree(tiny_data, bad)
     broken = D.Dataset(bad, "train", load_frames=False)
