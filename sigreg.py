@@ -42,8 +42,9 @@ def epps_pulley_weights(knots=17, t_max=3.0):
 # On a CPU the knot loop below is memory-bound: each knot makes a few passes over an (L, B, M)
 # tensor (2.6 MB at train.py's L = 40 groups, B = 64, M = 256), more than a core's L2 cache holds.
 # Running it over chunks of groups that fit (~CPU_CHUNK elements) does the same arithmetic on every
-# element in the same order -- bit-identical values and gradients -- ~2x faster on 2 CPU cores
-# (python bench.py, its SIGReg row). A GPU takes the whole tensor at once: more chunks, more launches.
+# element in the same order -- bit-identical values and gradients. On 2 shared CPU cores that was
+# as fast as the whole tensor while the host was quiet and ~2x faster while its memory was busy
+# (python bench.py prints the ratio). A GPU takes the whole tensor at once: fewer launches.
 CPU_CHUNK = 2**17
 
 
