@@ -49,7 +49,7 @@ STEPS=${STEPS:-3000}
 # 1e-3*sqrt(BATCH/64)), which is also the rollout rows' warm start (the --init chain below is
 # `train.py --rollout --warm-steps STEPS --warm-batch-size BATCH`); RANK: ranking-term flags for
 # the rollout rows' phase (train.py --rank-weight ...; README "Training"). The best 72-map recipe
-# measured, over the 30-minute cap from nothing on the hosts seen:
+# measured, at the 30-minute cap from nothing (27:50 to 34:19 on the hosts seen):
 #   BATCH=32 STEPS=6000 RANK="--rank-weight 0.6 --rank-every 2" OUT=out/repro-stack bash reproduce.sh
 BATCH=${BATCH:-64}
 read -r -a RANK <<< "${RANK-}"
