@@ -36,6 +36,7 @@ import torch
 import data as D
 import plan as P
 from model import ModelConfig, WorldModel
+import sigreg as SG
 from sigreg import SIGReg
 import train as TR
 
@@ -232,7 +233,6 @@ def main():
     # --- SIGReg's trig sums (sigreg._TrigSums), forward + backward at the single-step default's shape:
     # L = (K+2) * 8 patch locations = 40 groups of B = 64 samples on M = 256 directions, in the chunks
     # of groups that stay in a CPU's cache (sigreg.group_chunk) against the whole tensor at once.
-    import sigreg as SG
     xs = torch.randn((D.K + 2) * 8, B, 256, device=dev, requires_grad=True)
     up, tk = torch.randn(2, xs.shape[0], 256, len(sig.t), device=dev), sig.t.to(dev)
 

@@ -51,7 +51,9 @@ STEPS=${STEPS:-3000}
 # the rollout rows' phase (train.py --rank-weight ...; README "Training"). The best 72-map recipe
 # measured, at the 30-minute cap from nothing (27:50 to 34:19 on the hosts seen):
 #   BATCH=32 STEPS=6000 RANK="--rank-weight 0.6 --rank-every 2" OUT=out/repro-stack bash reproduce.sh
-BATCH=${BATCH:-64}
+# (train.py DEFAULT_BATCH: the default single-step batch, tested)
+DEFAULT_BATCH=64
+BATCH=${BATCH:-$DEFAULT_BATCH}
 read -r -a RANK <<< "${RANK-}"
 # Its own data folder per recipe (data.py rebuilds a folder whose settings differ, so pointing
 # this at another recipe's folder would overwrite it); the default maps' folder is train.py's
@@ -70,7 +72,7 @@ knobs="BASE_STEPS=$BASE_STEPS PLAN_DENSE=$PLAN_DENSE SWEEP_SCENES=$SWEEP_SCENES"
 [[ "${PLAN[*]-}" == "$PLAN_RESULTS" ]] || knobs="$knobs PLAN=${PLAN[*]-}"   # recorded when not the default
 knobs="$knobs TRAIN_MAPS=$TRAIN_MAPS STEPS=$STEPS"
 # recorded only when not the default, so that the folders made before these knobs stay valid
-[[ "$BATCH" == 64 ]] || knobs="$knobs BATCH=$BATCH"
+[[ "$BATCH" == "$DEFAULT_BATCH" ]] || knobs="$knobs BATCH=$BATCH"
 [[ ${#RANK[@]} == 0 ]] || knobs="$knobs RANK=${RANK[*]}"
 if [[ -f "$OUT/knobs" ]]; then
   was=$(cat "$OUT/knobs")

@@ -144,6 +144,8 @@ def test_batch_and_rank_knobs_change_the_main_rows_only(tmp_path):
     assert r.returncode == 0, r.stderr
     train_calls = {flag(c, "--name"): c for c in calls if c[0] == "train.py"}
     assert flag(train_calls["ad-e2e-jepa-s0"], "--batch-size") == "64"
+    import train
+    assert train.DEFAULT_BATCH == 64                     # the script's default is train.py's own
     assert not any("--rank-weight" in c for c in train_calls.values())
     r, calls = run_script(tmp_path, out, BATCH="32")
     assert r.returncode != 0 and "BATCH=32" in r.stderr and calls == []
