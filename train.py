@@ -102,7 +102,7 @@ def rank_negatives(fut, n_batch, n_hard=0, gen=None):
     return torch.cat(out, 1)
 
 
-def ranking_loss(model, z, a, target, z_ar, neg, temp, min_sep=1.0, horizon=F):
+def ranking_loss(model, z, a, target, z_ar, neg, temp, min_sep=1.0, horizon=F, final_only=False):
     """Not in the paper (--rank-weight; README Findings): a listwise ranking term over candidate
     futures, the order the planner needs (Eq. 15 picks the argmin of Eq. 14's cost). For sample b
     the candidates are its own future actions (j = 0) and M wrong ones neg[b] (rank_negatives),
@@ -122,23 +122,41 @@ def ranking_loss(model, z, a, target, z_ar, neg, temp, min_sep=1.0, horizon=F):
     frames per negative (H = 4 runs 10 of H = 8's 26 frames; on 2 CPU cores, with each call's
     fixed cost, it still took half to 2/3 of the term's extra time per step, and it planned
     worse than H = 8: the planner reads the cost at F, README Findings).
+    final_only (--rank-final): the term at k = F alone, the cost the planner reads. With the
+    truncated backprop its gradient flows through the negatives' last predictor call only (their
+    windows are detached), so their first F-1 calls run without autograd: the same gradient as the
+    k = F part of the full term, for ~40 % of the full term's extra time per step (README Findings).
     Returns (loss, the share of (negative, k) pairs kept)."""
     if not 1 <= horizon <= F:
         raise ValueError(f"the ranking term's horizon must be in 1..{F}, got {horizon}")
+    if final_only and horizon != F:
+        raise ValueError(f"final_only ranks at k = F = {F}; it conflicts with horizon {horizon}")
     neg, z_ar = neg[:, :, :horizon], z_ar[:, :horizon]                   # (B, M, H, 3), (B, H, ...)
     B, M, H = neg.shape[:3]
     fut = a[:, K:K + H]                                                    # (B, H, 3) a_t..a_{t+H-1}
+    nf = neg.flatten(0, 1)                                                 # (B*M, H, 3)
     # Sample b's M wrong futures are rows b*M .. b*M+M-1 and share its context: their context frames
     # run once per sample (shared_context, the planner's KV cache; the same values and gradients).
-    z_neg = model.rollout(z[:, :K + 1], a[:, :K], neg.flatten(0, 1), tbptt=True,
-                          shared_context=True)                             # (B*M, H, h, w, d)
-    z_all = torch.cat([z_ar[:, None], z_neg.unflatten(0, (B, M))], 1)      # (B, 1+M, H, h, w, d)
-    cost = (z_all - target[:, None, K + 1:K + 1 + H]).pow(2).flatten(3).mean(-1)   # (B, 1+M, H)
+    if final_only:
+        with torch.no_grad():                                              # calls 1..F-1: zhat_{t+1..t+F-1}
+            z_pre = model.rollout(z[:, :K + 1], a[:, :K], nf[:, :F - 1], shared_context=True)
+        # call F: the window zhat_{t+F-K-1..t+F-1} (F-1 >= K+1 predictions, no context frame left)
+        # under a_{t+F-K-1..t+F-1} (Eq. 22's window at j = F), with gradient
+        z_neg = model.predict(z_pre[:, -(K + 1):], nf[:, F - 1 - K:F])[:, -1:]   # (B*M, 1, h, w, d)
+        z_ar, ks = z_ar[:, -1:], slice(K + F, K + F + 1)                   # k = F only
+    else:
+        z_neg = model.rollout(z[:, :K + 1], a[:, :K], nf, tbptt=True,
+                              shared_context=True)                         # (B*M, H, h, w, d)
+        ks = slice(K + 1, K + 1 + H)                                       # k = 1..H
+    z_all = torch.cat([z_ar[:, None], z_neg.unflatten(0, (B, M))], 1)      # (B, 1+M, H', h, w, d)
+    cost = (z_all - target[:, None, ks]).pow(2).flatten(3).mean(-1)        # (B, 1+M, H'), H' = 1 or H
     with torch.no_grad():
         # where each candidate takes the car (data.poses_from_actions: Eq. 3 composed), (B, ., H, 3)
         p_true = D.poses_from_actions(fut.detach().cpu().double().numpy())
         p_neg = D.poses_from_actions(neg.detach().cpu().double().numpy())
         d = p_neg - p_true[:, None]                                        # (B, M, H, 3)
+        if final_only:
+            d = d[:, :, -1:]                                               # (B, M, 1, 3): the poses at t+F
         near = (np.hypot(d[..., 0], d[..., 1]) < min_sep) & (np.abs(D.wrap_angle(d[..., 2])) < 0.1)
         near = torch.from_numpy(near).to(cost.device)                      # (B, M, H)
         keep = torch.cat([torch.ones_like(near[:, :1]), ~near], 1)         # (B, 1+M, H); j = 0 always kept
@@ -182,7 +200,7 @@ def compute_loss(model, batch, cfg, sigreg, step_gen, with_rank=True):
         n_hard = cfg.get("rank_hard", 0)
         neg = rank_negatives(batch["a"][:, K:K + F], cfg["rank_negatives"] - n_hard, n_hard, g)
         rank, kept = ranking_loss(raw, z, batch["a"], target, parts["z_ar"], neg, cfg["rank_temp"],
-                                  horizon=cfg.get("rank_horizon", F))
+                                  horizon=cfg.get("rank_horizon", F), final_only=cfg.get("rank_final", False))
         loss = loss + cfg["rank_weight"] * rank
         terms["rank"], terms["rank_kept"] = rank.item(), kept
     if variant in ("ad-e2e-jepa", "lewm") and cfg["sigreg_weight"] > 0:
@@ -445,13 +463,17 @@ def parse_args(argv=None):
     ap.add_argument("--rank-every", type=int, default=1,
                     help="--rank-weight on every N-th step only (default 1: every step); the other steps "
                          "are plain rollout steps, so the term costs about 1/N of its time")
+    ap.add_argument("--rank-final", action="store_true",
+                    help=f"--rank-weight at the last horizon k = {F} alone (the cost the planner reads): the "
+                         f"negatives' first {F - 1} predictor calls then run without autograd, ~40 %% of the "
+                         f"term's extra time per step")
     ap.add_argument("--mirror", type=float, default=0.0,
                     help="fraction of training samples mirrored left-right, frames and actions (not in the "
                          "paper; README Findings); needs a second feature cache as large as the first")
     ap.add_argument("--pred-residual", action="store_true",
                     help="predictor outputs z_j + delta (not in the paper; README 'Findings')")
     args = ap.parse_args(argv)
-    tuned = [f for f in ("rank_negatives", "rank_hard", "rank_temp", "rank_horizon", "rank_every")
+    tuned = [f for f in ("rank_negatives", "rank_hard", "rank_temp", "rank_horizon", "rank_every", "rank_final")
              if getattr(args, f) != ap.get_default(f)]
     if tuned and args.rank_weight == 0:
         sys.exit(f"error: --{tuned[0].replace('_', '-')} tunes the ranking term, which is off: add --rank-weight "
@@ -493,10 +515,10 @@ if __name__ == "__main__":
                  f"add --rollout (or drop the flag)")
     if args.rank_weight > 0 and (args.rank_negatives < 1 or args.rank_temp <= 0 or
                                  not 0 <= args.rank_hard <= args.rank_negatives or not 1 <= args.rank_horizon <= F
-                                 or args.rank_every < 1):
+                                 or args.rank_every < 1 or (args.rank_final and args.rank_horizon != F)):
         sys.exit(f"error: --rank-negatives {args.rank_negatives} must be >= 1, --rank-hard {args.rank_hard} between 0 "
                  f"and it, --rank-temp {args.rank_temp} > 0, --rank-horizon {args.rank_horizon} in 1..{F} and "
-                 f"--rank-every {args.rank_every} >= 1")
+                 f"--rank-every {args.rank_every} >= 1 (--rank-final ranks at k = {F}: drop --rank-horizon with it)")
     if not 0.0 <= args.mirror <= 1.0:
         sys.exit(f"error: --mirror {args.mirror} is the fraction of mirrored training samples: give 0..1")
     if args.batch_size is None:                 # a rollout sample costs ~8x a single-step one
@@ -534,7 +556,7 @@ if __name__ == "__main__":
                target_grad=args.target_grad, encoder=args.encoder, init=args.init, warm_steps=warm,
                rank_weight=args.rank_weight, rank_negatives=args.rank_negatives, rank_temp=args.rank_temp,
                rank_hard=args.rank_hard, rank_horizon=args.rank_horizon, rank_every=args.rank_every,
-               mirror=args.mirror, warm_batch_size=args.warm_batch_size)
+               rank_final=args.rank_final, mirror=args.mirror, warm_batch_size=args.warm_batch_size)
     # The warm-start phase's settings: `python train.py --batch-size B --max-steps warm`'s, the
     # single-step default's at B = 64 (no-op when warm_steps = 0).
     wb = args.warm_batch_size
@@ -617,8 +639,8 @@ if __name__ == "__main__":
         # key that checkpoints made before it existed lack (the ranking term, --mirror: off).
         same = dict.fromkeys(("model", "rollout", "sigreg_weight", "batch_size", "max_steps", "lr", "seed", "encoder",
                               "init", "warm_steps"))
-        same.update(rank_weight=0.0, rank_negatives=3, rank_hard=0, rank_temp=0.1, rank_horizon=F, rank_every=1, mirror=0.0,
-                    warm_batch_size=DEFAULT_BATCH)
+        same.update(rank_weight=0.0, rank_negatives=3, rank_hard=0, rank_temp=0.1, rank_horizon=F, rank_every=1,
+                    rank_final=False, mirror=0.0, warm_batch_size=DEFAULT_BATCH)
         for k, old in same.items():
             if ckpt["config"].get(k, old) != cfg[k]:
                 sys.exit(f"error: --resume with {k}={cfg[k]!r} but the checkpoint was made with {k}="

@@ -66,12 +66,13 @@ def test_truncated_backprop():
     assert g[:, :K + 1].abs().max().item() > 0       # the teacher-forced term does reach them
 
 
-@pytest.mark.parametrize("H", [F, 3])
+@pytest.mark.parametrize("H", [F, 3, "final"])
 def test_ranking_loss_batched_equals_a_loop_by_hand(H):
     """The batched ranking term against one rollout per (sample, candidate) and the softmax,
     the near-duplicate mask (numpy poses) and the temperature computed one by one. With a
     horizon H < F the loop still rolls out all F steps and keeps the first H costs: the
-    shortened rollout must give the same terms."""
+    shortened rollout must give the same terms; "final" (--rank-final) keeps the last one."""
+    final = H == "final"
     torch.manual_seed(0)
     cfg = ModelConfig(enc_dim=32, enc_depth=1, enc_heads=2, pred_dim=32, pred_depth=1, pred_heads=2,
                       adaln_init="small")
@@ -85,7 +86,7 @@ def test_ranking_loss_batched_equals_a_loop_by_hand(H):
     a[1, K:] = a[2, K:] + 1e-3                                         # sample 2 is a near-duplicate of 1's future
     _, _, parts = TR.rollout_loss(m, z, a, z, return_parts=True)
     neg = TR.rank_negatives(a[:, K:], M - 1, 1, torch.Generator().manual_seed(0))   # 2 in-batch, 1 hard
-    loss, kept = TR.ranking_loss(m, z, a, z, parts["z_ar"], neg, temp, horizon=H)
+    loss, kept = TR.ranking_loss(m, z, a, z, parts["z_ar"], neg, temp, horizon=F if final else H, final_only=final)
     cost = np.zeros((B, 1 + M, F)); keep = np.ones((B, 1 + M, F), bool)
     for b in range(B):
         for j in range(1 + M):
@@ -98,15 +99,49 @@ def test_ranking_loss_batched_equals_a_loop_by_hand(H):
                 d = D.poses_from_actions(fut.numpy()) - D.poses_from_actions(a[b, K:].numpy())
                 keep[b, j] = ~((np.hypot(d[:, 0], d[:, 1]) < 1.0) & (np.abs(D.wrap_angle(d[:, 2])) < 0.1))
     assert not keep[1, 1].all() and keep[1, 1, 0] == False             # the duplicate is left out
-    cost, keep = cost[..., :H], keep[..., :H]                          # the horizons the term covers
+    ks = slice(F - 1, F) if final else slice(0, H)                    # the horizons the term covers
+    cost, keep = cost[..., ks], keep[..., ks]
     tau = temp * cost[:, 0].mean(0)                                    # (H,)
     want = []
     for b in range(B):
-        for k in range(H):
+        for k in range(cost.shape[-1]):
             lg = -cost[b, keep[b, :, k], k] / tau[k]                   # j = 0 comes first
             want.append(-(lg[0] - np.log(np.exp(lg).sum())))
     assert abs(loss.item() - np.mean(want)) < 1e-9
     assert abs(kept - keep[:, 1:].mean()) < 1e-6                       # a float32 mean
+
+
+def test_rank_final_has_the_gradient_of_the_full_terms_last_horizon():
+    """--rank-final runs the negatives' first F-1 predictor calls without autograd. With the
+    truncated backprop no gradient went through them anyway, so the weights' gradient must be
+    that of the full term's k = F summand, computed here from the rollout with gradient."""
+    torch.manual_seed(1)
+    cfg = ModelConfig(enc_dim=32, enc_depth=1, enc_heads=2, pred_dim=32, pred_depth=1, pred_heads=2,
+                      adaln_init="small")
+    m = WorldModel(cfg).double()
+    h, w = cfg.latent_grid
+    B, M, temp = 4, 2, 0.2
+    z = torch.randn(B, K + 1 + F, h, w, cfg.latent_dim, dtype=torch.float64)
+    a = torch.randn(B, K + F, 3, dtype=torch.float64)
+    a[..., 0] = a[..., 0].abs() * 3
+    neg = TR.rank_negatives(a[:, K:], M)
+
+    def grads(final):
+        m.zero_grad()
+        _, _, parts = TR.rollout_loss(m, z, a, z, return_parts=True)
+        if final:
+            loss, _ = TR.ranking_loss(m, z, a, z, parts["z_ar"], neg, temp, final_only=True)
+        else:                                       # the k = F summand, from the full rollouts
+            z_neg = m.rollout(z[:, :K + 1], a[:, :K], neg.flatten(0, 1), tbptt=True)[:, -1]   # (B*M, h, w, d)
+            z_all = torch.cat([parts["z_ar"][:, -1:], z_neg.unflatten(0, (B, M))], 1)        # (B, 1+M, h, w, d)
+            cost = (z_all - z[:, None, K + F]).pow(2).flatten(2).mean(-1)                   # (B, 1+M)
+            loss = -torch.log_softmax(-cost / (temp * cost[:, 0].mean().detach()), 1)[:, 0].mean()
+        loss.backward()
+        return loss.item(), torch.cat([p.grad.flatten() for p in m.predictor.parameters()])
+
+    (l_f, g_f), (l_w, g_w) = grads(True), grads(False)
+    assert abs(l_f - l_w) < 1e-12 and g_w.abs().max() > 0
+    assert torch.allclose(g_f, g_w, rtol=1e-9, atol=1e-12)
 
 
 def test_hard_negatives_scale_the_path_and_turn_the_heading():
