@@ -51,6 +51,9 @@ STEPS=${STEPS:-3000}
 # the rollout rows' phase (train.py --rank-weight ...; README "Training"). The best 72-map recipe
 # measured, at the 30-minute cap from nothing (27:50 to 34:19 on the hosts seen):
 #   BATCH=32 STEPS=6000 RANK="--rank-weight 0.6 --rank-every 2" OUT=out/repro-stack bash reproduce.sh
+# and the ranking term at the last horizon alone on the default warm start, the cheapest that keeps
+# most of the term's gain (README Training):
+#   RANK="--rank-weight 0.3 --rank-final" OUT=out/repro-rankf bash reproduce.sh
 # (train.py DEFAULT_BATCH: the default single-step batch, tested)
 DEFAULT_BATCH=64
 BATCH=${BATCH:-$DEFAULT_BATCH}

@@ -9,6 +9,8 @@ train.py -- train an action-conditioned JEPA world model on the toy driving logs
   python train.py --no-sigreg        # the ablation the paper does not show (lambda = 0)
   python train.py --rollout --rank-weight 0.3   # + a ranking term over wrong futures (not in the
                                      # paper; README Findings)
+  python train.py --rollout --rank-weight 0.3 --rank-final   # the term at the last horizon alone:
+                                     # most of its gain, under half its cost (README Training)
   torchrun --nproc_per_node=2 train.py --rollout   # data-parallel, as in nanoGPT
 
 The script reads top to bottom: arguments, distributed setup, data (built if missing), the
@@ -125,7 +127,7 @@ def ranking_loss(model, z, a, target, z_ar, neg, temp, min_sep=1.0, horizon=F, f
     final_only (--rank-final): the term at k = F alone, the cost the planner reads. With the
     truncated backprop its gradient flows through the negatives' last predictor call only (their
     windows are detached), so their first F-1 calls run without autograd: the same gradient as the
-    k = F part of the full term, for ~40 % of the full term's extra time per step (README Findings).
+    k = F part of the full term, for under half the full term's extra time per step (README Training).
     Returns (loss, the share of (negative, k) pairs kept)."""
     if not 1 <= horizon <= F:
         raise ValueError(f"the ranking term's horizon must be in 1..{F}, got {horizon}")
@@ -465,7 +467,7 @@ def parse_args(argv=None):
                          "are plain rollout steps, so the term costs about 1/N of its time")
     ap.add_argument("--rank-final", action="store_true",
                     help=f"--rank-weight at the last horizon k = {F} alone (the cost the planner reads): the "
-                         f"negatives' first {F - 1} predictor calls then run without autograd, ~40 %% of the "
+                         f"negatives' first {F - 1} predictor calls then run without autograd, under half the "
                          f"term's extra time per step")
     ap.add_argument("--mirror", type=float, default=0.0,
                     help="fraction of training samples mirrored left-right, frames and actions (not in the "

@@ -404,6 +404,10 @@ def test_bad_flags(tiny_data, tmp_path, script_error):
                                                             "--data", tiny_data)
     assert "--rank-every 0" in script_error("train.py", "--rollout", "--rank-weight", "0.1", "--rank-every", "0",
                                             "--data", tiny_data)
+    assert "drop --rank-horizon" in script_error("train.py", "--rollout", "--rank-weight", "0.1", "--rank-final",
+                                                 "--rank-horizon", "4", "--data", tiny_data)
+    assert "--rank-final tunes the ranking term" in script_error("train.py", "--rollout", "--rank-final",
+                                                                 "--data", tiny_data)
     assert "--mirror 1.5" in script_error("train.py", "--mirror", "1.5", "--data", tiny_data)
     assert "need a larger batch" in script_error("train.py", "--rollout", "--rank-weight", "0.1", "--rank-negatives",
                                                  "8", "--batch-size", "8", "--data", tiny_data)
