@@ -48,14 +48,20 @@ def test_rollout_loss_matches_hand_computation():
     assert abs(loss.item() - (tf + sum(ar)) / F) < 1e-12                 # Eq. 12: the 1/F
 
 
-def test_truncated_backprop():
-    torch.manual_seed(0)
+def tiny_model_and_window(B, seed=0, requires_grad=False):
+    """A one-block float64 world model and random latents z (B, K+1+F, h, w, d) and actions
+    a (B, K+F, 3): the inputs of the rollout-phase losses."""
+    torch.manual_seed(seed)
     cfg = ModelConfig(enc_dim=32, enc_depth=1, enc_heads=2, pred_dim=32, pred_depth=1, pred_heads=2,
                       adaln_init="small")
     m = WorldModel(cfg).double()
     h, w = cfg.latent_grid
-    z = torch.randn(2, K + 1 + F, h, w, cfg.latent_dim, dtype=torch.float64, requires_grad=True)
-    a = torch.randn(2, K + F, 3, dtype=torch.float64)
+    z = torch.randn(B, K + 1 + F, h, w, cfg.latent_dim, dtype=torch.float64, requires_grad=requires_grad)
+    return m, z, torch.randn(B, K + F, 3, dtype=torch.float64)
+
+
+def test_truncated_backprop():
+    m, z, a = tiny_model_and_window(2, requires_grad=True)
     _, _, parts = TR.rollout_loss(m, z, a, z.detach(), return_parts=True)
     for k in (3, F):                    # a later rollout term: L_k with k >= 2
         g, = torch.autograd.grad(parts["ar"][k - 2], z, retain_graph=True)
@@ -73,14 +79,8 @@ def test_ranking_loss_batched_equals_a_loop_by_hand(H):
     horizon H < F the loop still rolls out all F steps and keeps the first H costs: the
     shortened rollout must give the same terms; "final" (--rank-final) keeps the last one."""
     final = H == "final"
-    torch.manual_seed(0)
-    cfg = ModelConfig(enc_dim=32, enc_depth=1, enc_heads=2, pred_dim=32, pred_depth=1, pred_heads=2,
-                      adaln_init="small")
-    m = WorldModel(cfg).double()
-    h, w = cfg.latent_grid
     B, M, temp = 5, 3, 0.2
-    z = torch.randn(B, K + 1 + F, h, w, cfg.latent_dim, dtype=torch.float64)
-    a = torch.randn(B, K + F, 3, dtype=torch.float64)
+    m, z, a = tiny_model_and_window(B)
     a[..., 0] = a[..., 0].abs() * 3                                    # metres forward per step
     a[..., 2] *= 0.1
     a[1, K:] = a[2, K:] + 1e-3                                         # sample 2 is a near-duplicate of 1's future
@@ -115,14 +115,8 @@ def test_rank_final_has_the_gradient_of_the_full_terms_last_horizon():
     """--rank-final runs the negatives' first F-1 predictor calls without autograd. With the
     truncated backprop no gradient went through them anyway, so the weights' gradient must be
     that of the full term's k = F summand, computed here from the rollout with gradient."""
-    torch.manual_seed(1)
-    cfg = ModelConfig(enc_dim=32, enc_depth=1, enc_heads=2, pred_dim=32, pred_depth=1, pred_heads=2,
-                      adaln_init="small")
-    m = WorldModel(cfg).double()
-    h, w = cfg.latent_grid
     B, M, temp = 4, 2, 0.2
-    z = torch.randn(B, K + 1 + F, h, w, cfg.latent_dim, dtype=torch.float64)
-    a = torch.randn(B, K + F, 3, dtype=torch.float64)
+    m, z, a = tiny_model_and_window(B, seed=1)
     a[..., 0] = a[..., 0].abs() * 3
     neg = TR.rank_negatives(a[:, K:], M)
 
