@@ -18,6 +18,8 @@ shared and noisy: compare ratios measured together, not numbers from different r
     training step.
   * the ranking term's wrong futures (train.py --rank-weight): their rollout with and without the
     shared context; SIGReg's trig sums in cache-sized chunks against the whole tensor at once.
+  * a whole rollout-phase step: plain (--rank-weight 0), with the ranking term at every horizon
+    and at the last alone (train.py --rollout's default), each alternated with the plain one.
   * peak memory (max RSS on CPU, max allocated on CUDA).
   * --compile: the same planner with a torch.compile'd predictor (plan.py --compile), same run;
     --profile: the eager rollout's self time per aten op (where the time goes);
@@ -266,9 +268,10 @@ def main():
     print(f"  ranking term's wrong futures ({Bs} x {M}), rollout forward + backward: {t_sh * 1e3:.0f} ms with the "
           f"shared context, {t_rows * 1e3:.0f} ms with one per row (paired speedup {ratio:.2f}x)")
     # --- a whole rollout-phase step (batch 32, forward + backward of compute_loss, no optimizer step):
-    # plain, with the ranking term at every horizon (--rank-weight), and at the last one alone
-    # (--rank-final, whose wrong futures run their first F-1 calls without autograd). Each is
-    # alternated with the plain step: the paired ratios are what the term costs.
+    # plain (the paper's loss, --rank-weight 0), with the ranking term at every horizon
+    # (--no-rank-final), and at the last one alone (--rollout's default, --rank-final, whose wrong
+    # futures run their first F-1 calls without autograd). Each is alternated with the plain step:
+    # the paired ratios are what the term costs.
     xr = torch.randn(Bs, D.K + 1 + D.F, 8, 16, 128, device=dev)
     ar = torch.randn(Bs, D.K + D.F, 3, device=dev)
     rcfg = dict(rollout=True, sigreg_weight=0.09, rank_negatives=M, rank_temp=0.1)
@@ -285,8 +288,9 @@ def main():
     t_p2, t_fin, r_fin = alternate(plain, rollout_step(rank_weight=0.3, rank_final=True), args.reps, sync)
     res["rollout_step"] = dict(batch=Bs, plain_s=(t_p + t_p2) / 2, rank_s=t_full, rank_final_s=t_fin,
                                rank_ratio=r_full, rank_final_ratio=r_fin)
-    print(f"  rollout-phase step (batch {Bs}), forward + backward: plain {(t_p + t_p2) / 2 * 1e3:.0f} ms, "
-          f"+ ranking term {t_full * 1e3:.0f} ms ({r_full:.2f}x), + --rank-final {t_fin * 1e3:.0f} ms ({r_fin:.2f}x)")
+    print(f"  rollout-phase step (batch {Bs}), forward + backward: plain (--rank-weight 0) {(t_p + t_p2) / 2 * 1e3:.0f} "
+          f"ms, + the ranking term at every horizon (--no-rank-final) {t_full * 1e3:.0f} ms ({r_full:.2f}x), at the "
+          f"last alone (the default) {t_fin * 1e3:.0f} ms ({r_fin:.2f}x)")
     res["peak_memory_mb"] = (torch.cuda.max_memory_allocated() / 2 ** 20 if dev.startswith("cuda")
                              else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
     print(f"speedup over jepa-wm: " + ", ".join(f"N={n}: {s:.1f}x" for n, s in res["speedup_vs_jepa_wm"].items())

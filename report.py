@@ -33,11 +33,35 @@ import numpy as np
 
 from metrics import KEYS as SUB      # the EPDMS sub-metrics in Table 4's column order (numpy only)
 
-# The main rows; {steps} is filled in from the run's own train.json (reproduce.sh's STEPS knob).
+# The main rows; {steps} and {flags} are filled in from the run's own train.json (reproduce.sh's
+# STEPS and RANK knobs).
 MAIN = (("ad-e2e-jepa", "AD-E2E-JEPA (`train.py`: {steps} single-step steps)"),
-        ("ad-e2e-jepa-rollout", "+ rollout (`train.py --rollout`: + {steps} rollout steps)"),
+        ("ad-e2e-jepa-rollout", "+ rollout (`train.py --rollout{flags}`: + {steps} rollout steps)"),
         ("ad-e2e-jepa-nosigreg", "without SIGReg (`--no-sigreg`, {steps} steps)"))
 MATCHED = ("lewm", "dino-wm", "jepa-wm", "ad-e2e-jepa")
+# train.py --rollout's ranking-term settings by default (train.DEFAULT_RANK_WEIGHT and its flags'
+# defaults; tested equal), and what a config made before a key existed had (--rank-final came in
+# the twenty-fifth session: ranking at every horizon; before the term existed its weight was 0).
+RANK_DEFAULTS = dict(rank_weight=0.3, rank_final=True, rank_horizon=8, rank_every=1, rank_negatives=3, rank_hard=0,
+                     rank_temp=0.1)
+RANK_MISSING = dict(RANK_DEFAULTS, rank_weight=0.0, rank_final=False)
+
+
+def rank_flags(config):
+    """The flags that give a --rollout run's ranking term on top of `train.py --rollout`: '' for the
+    default, ' --rank-weight 0' for the paper's rollout loss alone (the default before the
+    twenty-sixth session), else each setting that differs, so that a row's label is its command."""
+    c = {k: config.get(k, v) for k, v in RANK_MISSING.items()}
+    if c["rank_weight"] == 0:
+        return " --rank-weight 0"
+    flags = []
+    for k, v in c.items():
+        if k == "rank_final":               # implied by a horizon below 8, else spelled out when off
+            if not v and c["rank_horizon"] == RANK_DEFAULTS["rank_horizon"]:
+                flags.append("--no-rank-final")
+        elif v != RANK_DEFAULTS[k]:
+            flags.append(f"--{k.replace('_', '-')} {v:g}")
+    return "".join(" " + f for f in flags)
 
 
 def load(path, missing):
@@ -107,7 +131,7 @@ def report(out):
             continue
         keys = [k for k, _ in PLAN_COLS] + list(SUB) + ["cost_rank_corr", "scenes", "goal_dist"]
         t = load(os.path.join(out, f"{run}-s{seeds[0]}", "train.json"), missing)
-        label = label.format(steps=t["config"]["max_steps"] if t else "?")
+        label = label.format(steps=t["config"]["max_steps"] if t else "?", flags=rank_flags(t["config"]) if t else "")
         main[run] = dict(label=label, seeds=len(plans), **{k: stats([p.get(k) for p in plans]) for k in keys})
         if ref is None:
             ref = plans[0]                       # reference rows: the same test scenes for every plan

@@ -13,15 +13,13 @@
 #  - the MAIN rows (claims 3, 6): ad-e2e-jepa at its defaults, + rollout, and without SIGReg
 #    (500 steps: the collapse claim 6 is about shows within them), SEEDS seeds each, planned on
 #    the whole test split.
-# Wall time on 2 CPU cores, the default recipe (72 maps, 3000 + 500 steps), summed from the
-# measured parts of the pass the README's Results come from (README "How these numbers were
-# made"): the build ~6 min (generation, vocabulary, encoding the frames once); matched rows
-# 44 min (the three baselines' training dominates); the main rows ~40 min a seed (training
-# 18-21 min, three 660-scene plans ~7 min each); the default on the matched scenes 0.4 min;
-# candidate sweep 15.5 min; transfer 2.6 + 5 min a seed (random, pretrained arm); bench
-# 3.5 min. SEEDS=1: ~2 h; SEEDS=3: ~3.5 h. (Since that pass the build takes ~3.5 min, and each
-# training and transfer run starts ~1 min sooner: it no longer decodes the frames once their
-# features are cached. ~15 min less in all for SEEDS=3; not re-timed.)
+# Wall time on 2 CPU cores, the default recipe (72 maps, 3000 + 500 steps, the ranking term at the
+# last horizon), summed from the measured parts of the pass the README's Results come from (README
+# "How these numbers were made"): the build ~6 min (generation and vocabulary 3.5, encoding the
+# frames once 2-3); matched rows 44 min (the three baselines' training dominates); the main rows
+# ~40 min a seed (training 21-23 min, three 660-scene plans 5.5-6 min each); the default on the
+# matched scenes 0.4 min; candidate sweep 11 min; transfer 2.4 + 5 min a seed (random, pretrained
+# arm); bench 3.3 min. SEEDS=1: ~2 h; SEEDS=3: ~3.5 h.
 #
 # Resumable: the ~3.5 h of SEEDS=3 rarely fit one sitting, so rerunning the script after an
 # interruption (Ctrl-C, a crash, a closed laptop) picks up where it stopped. A step whose output
@@ -47,17 +45,26 @@ TRAIN_MAPS=${TRAIN_MAPS:-$DEFAULT_TRAIN_MAPS}
 STEPS=${STEPS:-3000}
 # BATCH: the single-step rows' batch (train.py --batch-size; their peak LR follows as
 # 1e-3*sqrt(BATCH/64)), which is also the rollout rows' warm start (the --init chain below is
-# `train.py --rollout --warm-steps STEPS --warm-batch-size BATCH`); RANK: ranking-term flags for
-# the rollout rows' phase (train.py --rank-weight ...; README "Training"). The best 72-map recipe
-# measured, at the 30-minute cap from nothing (27:50 to 34:19 on the hosts seen):
-#   BATCH=32 STEPS=6000 RANK="--rank-weight 0.6 --rank-every 2" OUT=out/repro-stack bash reproduce.sh
-# and the ranking term at the last horizon alone on the default warm start, the cheapest that keeps
-# most of the term's gain (README Training):
-#   RANK="--rank-weight 0.3 --rank-final" OUT=out/repro-rankf bash reproduce.sh
-# (train.py DEFAULT_BATCH: the default single-step batch, tested)
+# `train.py --rollout --warm-steps STEPS --warm-batch-size BATCH`); RANK: the ranking-term flags
+# of the rollout rows' phase (README "Training"), by default train.py --rollout's own: the term at
+# the last horizon alone, at weight 0.3. The paper's rollout loss alone, the default until the
+# twenty-sixth session, whose Results are kept in docs/results-norank.md:
+#   RANK="--rank-weight 0" OUT=out/repro bash reproduce.sh
+# and the best 72-map recipe measured, at the 30-minute cap from nothing (27:50 to 34:19 on the
+# hosts seen), the term at every horizon on every other step:
+#   BATCH=32 STEPS=6000 RANK="--rank-weight 0.6 --rank-every 2 --no-rank-final" OUT=out/repro-stack bash reproduce.sh
+# (train.py DEFAULT_BATCH and DEFAULT_RANK_WEIGHT: the defaults, tested)
 DEFAULT_BATCH=64
 BATCH=${BATCH:-$DEFAULT_BATCH}
-read -r -a RANK <<< "${RANK-}"
+DEFAULT_RANK="--rank-weight 0.3 --rank-final"
+read -r -a RANK <<< "${RANK:-$DEFAULT_RANK}"
+# A RANK that turns the term on names its horizons, so that the knobs below say what was trained
+# (before the twenty-sixth session train.py's --rank-weight ranked at every horizon by default).
+if [[ "${RANK[*]}" != "--rank-weight 0" && "${RANK[*]}" != *rank-final* ]]; then
+  echo "error: RANK=\"${RANK[*]}\" must say which horizons the ranking term ranks: add --rank-final (the" \
+       "last alone, train.py's default) or --no-rank-final (every horizon), or give RANK=\"--rank-weight 0\"" >&2
+  exit 1
+fi
 # Its own data folder per recipe (data.py rebuilds a folder whose settings differ, so pointing
 # this at another recipe's folder would overwrite it); the default maps' folder is train.py's
 # default data/toy, so that the quick start's build is reused.
@@ -76,12 +83,17 @@ knobs="BASE_STEPS=$BASE_STEPS PLAN_DENSE=$PLAN_DENSE SWEEP_SCENES=$SWEEP_SCENES"
 knobs="$knobs TRAIN_MAPS=$TRAIN_MAPS STEPS=$STEPS"
 # recorded only when not the default, so that the folders made before these knobs stay valid
 [[ "$BATCH" == "$DEFAULT_BATCH" ]] || knobs="$knobs BATCH=$BATCH"
-[[ ${#RANK[@]} == 0 ]] || knobs="$knobs RANK=${RANK[*]}"
+knobs="$knobs RANK=${RANK[*]}"
 if [[ -f "$OUT/knobs" ]]; then
   was=$(cat "$OUT/knobs")
   # A folder made before these two knobs existed (or when they were recorded only if changed)
   # used the 24-map, 4500-step recipe.
   [[ "$was" == *TRAIN_MAPS=* ]] || was="$was TRAIN_MAPS=24 STEPS=4500"
+  # One made before RANK was always recorded (the twenty-sixth session) and has none trained its
+  # rollout rows with the paper's loss alone, the default then; a RANK recorded then without
+  # --rank-final ranked at every horizon.
+  [[ "$was" == *RANK=* ]] || was="$was RANK=--rank-weight 0"
+  [[ "$was" == *"RANK=--rank-weight 0" || "$was" == *rank-final* ]] || was="$was --no-rank-final"
   if [[ "$was" != "$knobs" ]]; then
     echo "error: $OUT was made with $was, this run has $knobs: pass another OUT=... or delete $OUT" >&2
     exit 1

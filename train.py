@@ -3,14 +3,14 @@ train.py -- train an action-conditioned JEPA world model on the toy driving logs
 
   python train.py                    # AD-E2E-JEPA, single-step loss (Eq. 11)
   python train.py --rollout          # single-step warm start, then the teacher-forcing and
-                                     # rollout losses (Eq. 12, App. Eqs. 15-23)
+                                     # rollout losses (Eq. 12, App. Eqs. 15-23) + a ranking term
+                                     # over wrong futures at the last horizon (not in the paper;
+                                     # README Training: it plans better)
+  python train.py --rollout --rank-weight 0  # the paper's rollout loss alone
+  python train.py --rollout --no-rank-final  # the ranking term at every horizon (~1.5x the cost)
   python train.py --rollout --warm-steps 0   # the rollout loss from the first step
   python train.py --model jepa-wm    # the paper's baselines: jepa-wm, dino-wm, lewm
   python train.py --no-sigreg        # the ablation the paper does not show (lambda = 0)
-  python train.py --rollout --rank-weight 0.3   # + a ranking term over wrong futures (not in the
-                                     # paper; README Findings)
-  python train.py --rollout --rank-weight 0.3 --rank-final   # the term at the last horizon alone:
-                                     # most of its gain, under half its cost (README Training)
   torchrun --nproc_per_node=2 train.py --rollout   # data-parallel, as in nanoGPT
 
 The script reads top to bottom: arguments, distributed setup, data (built if missing), the
@@ -105,8 +105,9 @@ def rank_negatives(fut, n_batch, n_hard=0, gen=None):
 
 
 def ranking_loss(model, z, a, target, z_ar, neg, temp, min_sep=1.0, horizon=F, final_only=False):
-    """Not in the paper (--rank-weight; README Findings): a listwise ranking term over candidate
-    futures, the order the planner needs (Eq. 15 picks the argmin of Eq. 14's cost). For sample b
+    """Not in the paper (--rank-weight; on in --rollout by default, final_only; --rank-weight 0 is the
+    paper's loss alone; README Training and Findings): a listwise ranking term over candidate
+    futures, the order the planner needs (Eq. 14 picks the argmin of Eq. 13's cost). For sample b
     the candidates are its own future actions (j = 0) and M wrong ones neg[b] (rank_negatives),
     all rolled out from b's context. At every horizon k = 1..H (H = horizon, F by default),
         c_{b,j,k} = mean over (h, w, d) of (zhat^j_{t+k} - sg(z_{t+k}))^2
@@ -392,6 +393,11 @@ def plot_curves(history, path):
 DEFAULT_STEPS = 3000
 # The single-step default's batch, which is also the batch the peak LR is quoted at.
 DEFAULT_BATCH = 64
+# The weight of the ranking term that --rollout adds by default (not in the paper; README
+# "Training", "How the default was chosen": the term at the last horizon alone, --rank-final,
+# gave 58.5 EPDMS, 6.42 m FDE and 55 % hit@5 over 3 seeds vs 57.5 / 6.81 / 51 % for the paper's
+# rollout loss alone, for 1.45x the rollout phase's time). reproduce.sh's RANK defaults to it.
+DEFAULT_RANK_WEIGHT = 0.3
 
 
 def peak_lr(batch):
@@ -450,9 +456,10 @@ def parse_args(argv=None):
     ap.add_argument("--pred-depth", type=int, default=None, help="predictor depth (default from model.py)")
     ap.add_argument("--pred-dim", type=int, default=None, help="predictor width (default from model.py)")
     ap.add_argument("--adaln-init", default=None, help="zero | small (modulation layer init)")
-    ap.add_argument("--rank-weight", type=float, default=0.0,
-                    help="weight of a ranking term over wrong futures in the rollout phase "
-                         "(not in the paper; README Findings); 0 = off")
+    ap.add_argument("--rank-weight", type=float, default=None,
+                    help=f"weight of a ranking term over wrong futures in the rollout phase (not in the paper; "
+                         f"README Training); default {DEFAULT_RANK_WEIGHT} with --rollout for ad-e2e-jepa, else 0; "
+                         f"--rank-weight 0 = the paper's rollout loss alone")
     ap.add_argument("--rank-negatives", type=int, default=3, help="negatives per sample for --rank-weight")
     ap.add_argument("--rank-hard", type=int, default=0,
                     help="how many of the --rank-negatives are perturbations of the real future (distance, yaw "
@@ -465,21 +472,31 @@ def parse_args(argv=None):
     ap.add_argument("--rank-every", type=int, default=1,
                     help="--rank-weight on every N-th step only (default 1: every step); the other steps "
                          "are plain rollout steps, so the term costs about 1/N of its time")
-    ap.add_argument("--rank-final", action="store_true",
-                    help=f"--rank-weight at the last horizon k = {F} alone (the cost the planner reads): the "
+    ap.add_argument("--rank-final", action=argparse.BooleanOptionalAction, default=None,
+                    help=f"the ranking term at the last horizon k = {F} alone (the cost the planner reads): the "
                          f"negatives' first {F - 1} predictor calls then run without autograd, under half the "
-                         f"term's extra time per step")
+                         f"term's extra time per step. Default: on, unless --rank-horizon < {F}; "
+                         f"--no-rank-final ranks at every horizon 1..--rank-horizon")
     ap.add_argument("--mirror", type=float, default=0.0,
                     help="fraction of training samples mirrored left-right, frames and actions (not in the "
                          "paper; README Findings); needs a second feature cache as large as the first")
     ap.add_argument("--pred-residual", action="store_true",
                     help="predictor outputs z_j + delta (not in the paper; README 'Findings')")
     args = ap.parse_args(argv)
+    # The ranking term's defaults (README Training, "How the default was chosen"): on for the
+    # --rollout phase of ad-e2e-jepa, at the last horizon alone; off otherwise (the single-step
+    # objective has no wrong futures to rank, and the baselines keep their papers' objectives).
     tuned = [f for f in ("rank_negatives", "rank_hard", "rank_temp", "rank_horizon", "rank_every", "rank_final")
              if getattr(args, f) != ap.get_default(f)]
+    if args.rank_weight is None:
+        args.rank_weight = DEFAULT_RANK_WEIGHT if args.rollout and args.model == "ad-e2e-jepa" else 0.0
     if tuned and args.rank_weight == 0:
-        sys.exit(f"error: --{tuned[0].replace('_', '-')} tunes the ranking term, which is off: add --rank-weight "
-                 f"(e.g. 0.3) or drop the flag")
+        fix = ("add --rollout (it is a rollout-phase loss) or drop the flag" if not args.rollout else
+               f"add --rank-weight (--model {args.model} has it off by default) or drop the flag"
+               if args.model != "ad-e2e-jepa" else "drop the flag or --rank-weight 0")
+        sys.exit(f"error: --{tuned[0].replace('_', '-')} tunes the ranking term, which is off: {fix}")
+    if args.rank_final is None:
+        args.rank_final = args.rank_weight > 0 and args.rank_horizon == F
     return args
 
 
@@ -528,7 +545,7 @@ if __name__ == "__main__":
     if args.rank_weight > 0 and args.rank_negatives - args.rank_hard >= args.batch_size // world:
         sys.exit(f"error: {args.rank_negatives - args.rank_hard} in-batch negatives (--rank-negatives minus "
                  f"--rank-hard) need a larger batch: they are other samples of each process's batch of "
-                 f"{args.batch_size // world}; lower them or raise --batch-size")
+                 f"{args.batch_size // world}; lower them, raise --batch-size, or turn the term off (--rank-weight 0)")
     if args.batch_size % world:
         sys.exit(f"error: --batch-size {args.batch_size} is not divisible by the {world} processes")
     # The rollout recipe on a CPU budget: WARM_STEPS single-step steps (exactly `python train.py
@@ -566,8 +583,11 @@ if __name__ == "__main__":
     if warm and wb % world:
         sys.exit(f"error: the warm-start phase's batch {wb} is not divisible by the {world} processes: "
                  f"set --warm-batch-size to a multiple of {world}")
-    run = args.name or (args.model + ("-rollout" if args.rollout else "") + ("-nosigreg" if args.no_sigreg else "")
-                       + ("-cf" if args.counterfactual else ""))
+    # the default name says what differs from the default of its kind (-norank: --rollout with the
+    # paper's loss alone, so that it lands beside the default's run instead of on it)
+    norank = args.rollout and args.model == "ad-e2e-jepa" and args.rank_weight == 0
+    run = args.name or (args.model + ("-rollout" if args.rollout else "") + ("-norank" if norank else "")
+                        + ("-nosigreg" if args.no_sigreg else "") + ("-cf" if args.counterfactual else ""))
     run_dir = os.path.join(args.out, run)
     ckpt_path = os.path.join(run_dir, "ckpt.pt")
     torch.manual_seed(args.seed + rank)
@@ -645,8 +665,10 @@ if __name__ == "__main__":
                     rank_final=False, mirror=0.0, warm_batch_size=DEFAULT_BATCH)
         for k, old in same.items():
             if ckpt["config"].get(k, old) != cfg[k]:
+                hint = (" (--rank-weight 0: the paper's rollout loss alone, --rollout's default until the "
+                        "ranking term became it)" if k == "rank_weight" and ckpt["config"].get(k, old) == 0 else "")
                 sys.exit(f"error: --resume with {k}={cfg[k]!r} but the checkpoint was made with {k}="
-                         f"{ckpt['config'].get(k, old)!r}: use the same flags, or a new --name")
+                         f"{ckpt['config'].get(k, old)!r}: use the same flags{hint}, or a new --name")
         if ckpt["data_hash"] != data_hash:
             sys.exit(f"error: checkpoint was trained on data {ckpt['data_hash']}, {args.data} is {data_hash}")
         mcfg = saved_mcfg(ckpt["model_config"], f"--resume {ckpt_path}")

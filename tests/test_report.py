@@ -29,7 +29,8 @@ def test_main_rows_are_mean_and_std_over_seeds_and_sweep_is_ordered_by_n(tmp_pat
         write(f"{out}/ad-e2e-jepa-s{seed}/plan_vocab256_test.json", fake_plan(v))
     write(f"{out}/ad-e2e-jepa-rollout-s0/plan_vocab256_test.json", fake_plan(70.0))
     write(f"{out}/ad-e2e-jepa-rollout-s0/train.json", {"final": {"step": 321, "val_loss": 0.5, "eff_rank": 30.0, "dim": 32},
-                                                             "config": {"max_steps": 321}})
+                                                             "config": {"max_steps": 321, "rank_weight": 0.3,
+                                                                        "rank_final": True}})
     for n in (2048, 256, 1024):                       # glob order is not numeric order
         write(f"{out}/ad-e2e-jepa-rollout-sweep-s0/plan_vocab{n}_test.json", fake_plan(n / 100, vocab=n, scenes=25))
     write(f"{out}/ad-e2e-jepa-sweep-s0/plan_vocab512_test.json", fake_plan(7.0, vocab=512, scenes=25))
@@ -57,3 +58,20 @@ def test_main_rows_are_mean_and_std_over_seeds_and_sweep_is_ordered_by_n(tmp_pat
 
 def test_cli_refuses_a_folder_that_does_not_exist(tmp_path, script_error):
     assert "run `bash reproduce.sh` first" in script_error("report.py", tmp_path / "nope")
+
+
+def test_the_rollout_rows_label_is_the_command_of_its_ranking_term():
+    # relative to train.py --rollout's defaults, which report.py (numpy only) keeps a copy of
+    import train
+    a = train.parse_args(["--rollout"])
+    assert {k: getattr(a, k) for k in R.RANK_DEFAULTS} == R.RANK_DEFAULTS
+    assert R.rank_flags(R.RANK_DEFAULTS) == ""
+    assert R.rank_flags({}) == R.rank_flags({"rank_weight": 0.0}) == " --rank-weight 0"   # before the term existed
+    # a config from before --rank-final existed ranked at every horizon
+    assert R.rank_flags({"rank_weight": 0.6, "rank_every": 2}) == " --rank-weight 0.6 --no-rank-final --rank-every 2"
+    assert R.rank_flags(dict(R.RANK_DEFAULTS, rank_final=False, rank_horizon=4)) == " --rank-horizon 4"
+    # each flag string is what train.py resolves back to the same settings
+    for cfg in ({"rank_weight": 0.6, "rank_every": 2}, dict(R.RANK_DEFAULTS, rank_final=False, rank_horizon=4),
+                dict(R.RANK_DEFAULTS, rank_hard=2, rank_temp=0.05), {}):
+        a = train.parse_args(["--rollout"] + R.rank_flags(cfg).split())
+        assert all(getattr(a, k) == cfg.get(k, v) for k, v in R.RANK_MISSING.items()), cfg

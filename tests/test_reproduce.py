@@ -138,7 +138,7 @@ def test_batch_and_rank_knobs_change_the_main_rows_only(tmp_path):
     # BATCH / RANK (the stacked recipe of the README's Training section): the single-step rows
     # train at BATCH, the rollout rows add the RANK flags to their phase; the matched rows and the
     # SIGReg ablation are untouched. By default the single-step rows train at 64, the rollout rows
-    # have no ranking term, and a folder made with the defaults refuses the knobs.
+    # have train.py --rollout's own ranking term, and a folder made with the defaults refuses the knobs.
     out = tmp_path / "repro"
     r, calls = run_script(tmp_path, out)
     assert r.returncode == 0, r.stderr
@@ -146,10 +146,21 @@ def test_batch_and_rank_knobs_change_the_main_rows_only(tmp_path):
     assert flag(train_calls["ad-e2e-jepa-s0"], "--batch-size") == "64"
     import train
     assert train.DEFAULT_BATCH == 64                     # the script's default is train.py's own
-    assert not any("--rank-weight" in c for c in train_calls.values())
+    # the rollout rows' RANK flags by default resolve to train.py --rollout's own settings
+    rollout = train_calls["ad-e2e-jepa-rollout-s0"]
+    given = rollout[rollout.index("--seed") + 2:rollout.index("--data")]
+    keys = ("rank_weight", "rank_final", "rank_horizon", "rank_every", "rank_negatives", "rank_hard", "rank_temp")
+    resolved = lambda argv: {k: getattr(train.parse_args(argv), k) for k in keys}
+    assert given and resolved(["--rollout"] + given) == resolved(["--rollout"])
+    assert (out / "knobs").read_text().endswith(f"RANK={' '.join(given)}\n")
+    assert not any("--rank-weight" in c for n, c in train_calls.items() if n != "ad-e2e-jepa-rollout-s0")
     r, calls = run_script(tmp_path, out, BATCH="32")
     assert r.returncode != 0 and "BATCH=32" in r.stderr and calls == []
-    rank = "--rank-weight 0.6 --rank-every 2"
+    # a RANK that turns the term on must name its horizons (the meaning of a bare --rank-weight
+    # changed in the twenty-sixth session)
+    r, calls = run_script(tmp_path, tmp_path / "bare", RANK="--rank-weight 0.6")
+    assert r.returncode != 0 and "add --rank-final" in r.stderr and calls == []
+    rank = "--rank-weight 0.6 --rank-every 2 --no-rank-final"
     r, calls = run_script(tmp_path, tmp_path / "stack", BATCH="32", STEPS="6000", RANK=rank)
     assert r.returncode == 0, r.stderr
     train_calls = {flag(c, "--name"): c for c in calls if c[0] == "train.py"}
@@ -163,12 +174,37 @@ def test_batch_and_rank_knobs_change_the_main_rows_only(tmp_path):
 
 def test_a_folder_from_before_the_recipe_knobs_is_the_24_map_recipe(tmp_path):
     # Folders made when TRAIN_MAPS / STEPS were not recorded (out/repro, the 24-map Results) hold
-    # the 24-map, 4500-step recipe: they resume with those knobs and refuse today's defaults.
+    # the 24-map, 4500-step recipe (and the paper's rollout loss alone, as every folder from before
+    # RANK was recorded: the next test): they resume with those knobs and refuse today's defaults.
     out = tmp_path / "repro"
     out.mkdir()
     (out / "knobs").write_text("BASE_STEPS=300 PLAN_DENSE=20 SWEEP_SCENES=25\n")
     r, calls = run_script(tmp_path, out)
-    assert r.returncode != 0 and "TRAIN_MAPS=24 STEPS=4500" in r.stderr and calls == []
-    r, calls = run_script(tmp_path, out, TRAIN_MAPS="24", STEPS="4500")
+    assert r.returncode != 0 and "TRAIN_MAPS=24 STEPS=4500 RANK=--rank-weight 0," in r.stderr and calls == []
+    r, calls = run_script(tmp_path, out, TRAIN_MAPS="24", STEPS="4500", RANK="--rank-weight 0")
     assert r.returncode == 0, r.stderr
     assert calls[0][:3] == ["data.py", "--out", "data/toy-24"]
+
+
+def test_a_folder_from_before_rank_was_recorded_is_the_papers_rollout_loss(tmp_path):
+    # Folders made when RANK was recorded only if set (out/repro: the Results until the
+    # twenty-sixth session) trained their rollout rows with the paper's loss alone: they resume
+    # with RANK="--rank-weight 0" and refuse today's default; a RANK recorded then without
+    # --rank-final (out/repro-stack) ranked at every horizon: it resumes with --no-rank-final.
+    old = "BASE_STEPS=300 PLAN_DENSE=20 SWEEP_SCENES=25 TRAIN_MAPS=72 STEPS=3000"
+    out = tmp_path / "repro"
+    out.mkdir()
+    (out / "knobs").write_text(old + "\n")
+    r, calls = run_script(tmp_path, out)
+    assert r.returncode != 0 and "RANK=--rank-weight 0," in r.stderr and calls == []
+    r, calls = run_script(tmp_path, out, RANK="--rank-weight 0")
+    assert r.returncode == 0, r.stderr
+    rollout = next(c for c in calls if flag(c, "--name") == "ad-e2e-jepa-rollout-s0")
+    assert flag(rollout, "--rank-weight") == "0"
+    stack = tmp_path / "stack"
+    stack.mkdir()
+    (stack / "knobs").write_text(old.replace("3000", "6000") + " BATCH=32 RANK=--rank-weight 0.6 --rank-every 2\n")
+    r, calls = run_script(tmp_path, stack, BATCH="32", STEPS="6000", RANK="--rank-weight 0.6 --rank-every 2 --rank-final")
+    assert r.returncode != 0 and "--no-rank-final, this run" in r.stderr and calls == []
+    r, calls = run_script(tmp_path, stack, BATCH="32", STEPS="6000", RANK="--rank-weight 0.6 --rank-every 2 --no-rank-final")
+    assert r.returncode == 0, r.stderr

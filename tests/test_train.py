@@ -298,7 +298,7 @@ def test_warm_start_equals_init_chain_and_resumes(tiny_data, tmp_path, script_er
     run_train(tiny_data, out, *both, "--name", "cut", "--resume")
     # resuming with another objective is refused, naming the flag
     assert "rank_weight" in script_error("train.py", "--data", tiny_data, "--out", out, "--batch-size", "8",
-                                         "--warmup-steps", "2", *both, "--name", "cut", "--resume", "--rank-weight", "0.3")
+                                         "--warmup-steps", "2", *both, "--name", "cut", "--resume", "--rank-weight", "0")
     assert "mirror" in script_error("train.py", "--data", tiny_data, "--out", out, "--batch-size", "8",
                                     "--warmup-steps", "2", *both, "--name", "cut", "--resume", "--mirror", "0.5")
     assert "warm_batch_size" in script_error("train.py", "--data", tiny_data, "--out", out, "--batch-size", "8",
@@ -329,11 +329,14 @@ def test_two_processes_match_one(tiny_data, tmp_path):
 def test_init_starts_from_another_runs_weights(tiny_data, tiny_ckpt, tmp_path, script_error):
     # A run with --init and a vanishing LR ends where the other run (the session's tiny
     # checkpoint) ended; the same run without --init starts from fresh weights (different);
-    # a mismatched model is refused. The --init run also serves as the plain reference of a
-    # --rank-every run below (the same weights, batches and SIGReg directions).
+    # a mismatched model is refused. The --init run (the paper's rollout loss alone, --rank-weight 0)
+    # also serves as the plain reference of the default's ranking term below (the same weights,
+    # batches and SIGReg directions).
     out, a_ckpt = str(tmp_path), tiny_ckpt
-    run_train(tiny_data, out, "--max-steps", "2", "--rollout", "--name", "b", "--lr", "1e-12", "--init", a_ckpt)
-    run_train(tiny_data, out, "--max-steps", "2", "--rollout", "--warm-steps", "0", "--name", "c", "--lr", "1e-12")
+    run_train(tiny_data, out, "--max-steps", "2", "--rollout", "--name", "b", "--lr", "1e-12", "--init", a_ckpt,
+              "--rank-weight", "0")
+    run_train(tiny_data, out, "--max-steps", "2", "--rollout", "--warm-steps", "0", "--name", "c", "--lr", "1e-12",
+              "--rank-weight", "0")
     a, b, c = torch.load(a_ckpt, weights_only=False)["model"], history(out, "b")["model"], history(out, "c")["model"]
     key = "predictor.out_proj.weight"
     # c is the seed-0 initialization the tiny checkpoint started from (2 steps at LR 1e-12 move
@@ -341,11 +344,13 @@ def test_init_starts_from_another_runs_weights(tiny_data, tiny_ckpt, tmp_path, s
     # 1e-8 within which b matches a: so b can only have its weights through --init
     assert torch.allclose(a[key], b[key], atol=1e-8) and not torch.allclose(a[key], c[key], atol=1e-6)
     assert history(out, "b")["config"]["init"] == a_ckpt
-    # --rank-every 2, at the same vanishing LR (so the weights stay b's): the ranking term is on
-    # the main phase's steps 0 and 2 only; step 0's loss is b's plus the term, step 1's is b's
+    # --rollout's default ranking term (weight 0.3, the last horizon alone) with --rank-every 2, at
+    # the same vanishing LR (so the weights stay b's): the term is on the main phase's steps 0 and
+    # 2 only; step 0's loss is b's plus 0.3 x the term, step 1's is b's
     run_train(tiny_data, out, "--max-steps", "3", "--rollout", "--name", "r", "--lr", "1e-12", "--init", a_ckpt,
-              "--rank-weight", "0.3", "--rank-negatives", "2", "--rank-every", "2")
+              "--rank-negatives", "2", "--rank-every", "2")
     hb, hr = history(out, "b")["history"], history(out, "r")["history"]
+    assert (history(out, "r")["config"]["rank_weight"], history(out, "r")["config"]["rank_final"]) == (0.3, True)
     assert ["rank" in x for x in hr] == [True, False, True]
     assert np.isclose(hr[0]["loss"], hb[0]["loss"] + 0.3 * hr[0]["rank"], rtol=1e-5) and hr[0]["rank"] > 0.01
     assert np.isclose(hr[1]["loss"], hb[1]["loss"], rtol=1e-5)
@@ -394,14 +399,31 @@ def test_bad_flags(tiny_data, tmp_path, script_error):
                                                 "--data", tiny_data)
     assert "--rank-horizon 9" in script_error("train.py", "--rollout", "--rank-weight", "0.1", "--rank-horizon", "9",
                                               "--data", tiny_data)
-    assert "the ranking term, which is off" in script_error("train.py", "--rollout", "--rank-horizon", "4",
-                                                            "--data", tiny_data)
+    assert "drop the flag or --rank-weight 0" in script_error("train.py", "--rollout", "--rank-weight", "0",
+                                                              "--rank-horizon", "4", "--data", tiny_data)
+    assert "add --rank-weight (--model lewm" in script_error("train.py", "--model", "lewm", "--rollout",
+                                                             "--rank-every", "2", "--data", tiny_data)
     assert "--rank-every 0" in script_error("train.py", "--rollout", "--rank-weight", "0.1", "--rank-every", "0",
                                             "--data", tiny_data)
     assert "drop --rank-horizon" in script_error("train.py", "--rollout", "--rank-weight", "0.1", "--rank-final",
                                                  "--rank-horizon", "4", "--data", tiny_data)
-    assert "--rank-final tunes the ranking term" in script_error("train.py", "--rollout", "--rank-final",
-                                                                 "--data", tiny_data)
+    assert "--rank-final tunes the ranking term, which is off: add --rollout" in script_error(
+        "train.py", "--rank-final", "--data", tiny_data)
     assert "--mirror 1.5" in script_error("train.py", "--mirror", "1.5", "--data", tiny_data)
     assert "need a larger batch" in script_error("train.py", "--rollout", "--rank-weight", "0.1", "--rank-negatives",
                                                  "8", "--batch-size", "8", "--data", tiny_data)
+
+
+def test_the_ranking_term_is_on_for_the_rollout_phase_of_ad_e2e_jepa_alone():
+    # --rollout adds the ranking term at the last horizon (README Training); the single-step
+    # objective and the baselines keep their papers' objectives; --rank-weight 0 is the paper's
+    # rollout loss alone; a horizon below F or --no-rank-final ranks at every horizon up to it
+    def term(*argv):
+        a = TR.parse_args(list(argv))
+        return a.rank_weight, a.rank_final
+    assert term("--rollout") == (TR.DEFAULT_RANK_WEIGHT, True) and TR.DEFAULT_RANK_WEIGHT > 0
+    assert term() == term("--model", "jepa-wm", "--rollout") == term("--model", "lewm", "--rollout") == (0.0, False)
+    assert term("--rollout", "--rank-weight", "0") == (0.0, False)
+    assert term("--rollout", "--rank-horizon", "4") == term("--rollout", "--no-rank-final") == (TR.DEFAULT_RANK_WEIGHT, False)
+    assert term("--rollout", "--rank-weight", "0.6", "--rank-every", "2") == (0.6, True)
+    assert term("--model", "lewm", "--rollout", "--rank-weight", "0.3") == (0.3, True)
