@@ -49,7 +49,7 @@ STEPS=${STEPS:-3000}
 # of the rollout rows' phase (README "Training"), by default train.py --rollout's own: the term at
 # the last horizon alone, at weight 0.3. The paper's rollout loss alone, the default until the
 # twenty-sixth session, whose Results are kept in docs/results-norank.md:
-#   RANK="--rank-weight 0" OUT=out/repro bash reproduce.sh
+#   RANK="--rank-weight 0" OUT=out/repro72 bash reproduce.sh
 # and the best 72-map recipe measured, at the 30-minute cap from nothing (27:50 to 34:19 on the
 # hosts seen), the term at every horizon on every other step:
 #   BATCH=32 STEPS=6000 RANK="--rank-weight 0.6 --rank-every 2 --no-rank-final" OUT=out/repro-stack bash reproduce.sh
