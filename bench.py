@@ -76,7 +76,8 @@ def main():
     ap.add_argument("--vocab", default="256,512,1024,2048,4096,8192", help="candidate counts to time")
     ap.add_argument("--dense-max", type=int, default=256, help="largest N timed for jepa-wm (it is slow)")
     ap.add_argument("--reps", type=int, default=3, help="timed repetitions (1 above 1024 candidates)")
-    ap.add_argument("--dtype", default="bf16", choices=("bf16", "fp32"), help="planning precision, as plan.py")
+    ap.add_argument("--dtype", default="auto", choices=("auto", "bf16", "fp32"),
+                    help="planning precision, as plan.py (auto: bf16 where the hardware has it natively, else fp32)")
     ap.add_argument("--compile", action="store_true",
                     help="also time ad-e2e-jepa with a torch.compile'd predictor (plan.py --compile), same run")
     ap.add_argument("--profile", action="store_true",
@@ -92,7 +93,8 @@ def main():
     dev = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     sync = torch.cuda.synchronize if dev.startswith("cuda") else (lambda: None)
     torch.manual_seed(0)
-    res = {"device": dev, "threads": torch.get_num_threads()}
+    args.dtype = P.resolve_dtype(args.dtype, dev)
+    res = {"device": dev, "threads": torch.get_num_threads(), "dtype": args.dtype, "native_bf16": P.native_bf16(dev)}
 
     # --- the yardstick: dense matmul throughput --------------------------------------------
     for dt in (torch.float32, torch.bfloat16):
@@ -101,7 +103,8 @@ def main():
         res[f"matmul_gflops_{str(dt)[6:]}"] = 2 * 2048 ** 3 / t / 1e9
     peak = res["matmul_gflops_float32"]
     print(f"device {dev} ({res['threads']} threads): matmul fp32 {peak:.0f} GFLOP/s, "
-          f"bf16 {res['matmul_gflops_bfloat16']:.0f} GFLOP/s")
+          f"bf16 {res['matmul_gflops_bfloat16']:.0f} GFLOP/s ({'native' if res['native_bf16'] else 'emulated'}); "
+          f"planning in {args.dtype}")
 
     # --- planning time per scene ---------------------------------------------------------------
     rng = np.random.default_rng(0)

@@ -1299,14 +1299,19 @@ def build_vocab(futures, k, seed=0, iters=25):
     return V[np.argsort(endpoint_angle(V), kind="stable")]
 
 
-def subsample_vocab(vocab, n):
-    """The N candidates plan.py uses: every (len(vocab)-1)/(n-1)-th anchor of the sorted vocab."""
+def subsample_index(size, n):
+    """Indices of the N candidates plan.py uses in a sorted vocabulary of `size` anchors: every
+    (size-1)/(n-1)-th one, rounded (strictly increasing, since the step is >= 1)."""
     if not isinstance(n, (int, np.integer)) or n < 1:
         raise DataError(f"--vocab must be a positive integer, got {n!r}")
-    if n > len(vocab):
-        raise DataError(f"--vocab {n} is larger than the vocabulary ({len(vocab)} anchors): use at most {len(vocab)}")
-    idx = np.round(np.linspace(0, len(vocab) - 1, n)).astype(int) if n > 1 else np.array([0])
-    return vocab[idx]
+    if n > size:
+        raise DataError(f"--vocab {n} is larger than the vocabulary ({size} anchors): use at most {size}")
+    return np.round(np.linspace(0, size - 1, n)).astype(int) if n > 1 else np.array([0])
+
+
+def subsample_vocab(vocab, n):
+    """The N candidates plan.py uses (N, F, 3): the anchors of subsample_index."""
+    return vocab[subsample_index(len(vocab), n)]
 
 
 def load_vocab(root):

@@ -3,6 +3,7 @@ plan.py -- zero-shot goal-conditioned planning with a trained world model (Sec. 
 
   python plan.py --vocab 256                 # latest checkpoint under out/, test split
   python plan.py --ckpt out/ad-e2e-jepa-rollout/ckpt.pt --vocab 1024 --viz 4
+  python plan.py --vocab 256,512,1024,2048,4096,8192 --scenes 50   # the candidate sweep, in one pass
 
 For every test scene, with no driving policy at all:
   1. encode the K+1 context frames and the goal frame I_{t+F} into latents z;
@@ -35,6 +36,24 @@ import metrics as M
 from model import WorldModel
 
 K, F = D.K, D.F
+
+
+def native_bf16(device):
+    """Whether `device` multiplies bf16 matrices in hardware: a CUDA GPU that supports bf16, or a
+    CPU with AMX or AVX512-BF16 (Intel Cooper Lake / Sapphire Rapids on; torch.cpu.get_capabilities).
+    Elsewhere bf16 matmuls are emulated in fp32 registers, with a conversion on every load and
+    store, and run slower than fp32 itself: plan.py's --dtype auto then plans in fp32."""
+    if device.startswith("cuda"):
+        return torch.cuda.is_bf16_supported()
+    if device == "cpu":
+        caps = torch.cpu.get_capabilities()
+        return bool(caps.get("amx_bf16") or caps.get("avx512_bf16"))
+    return False
+
+
+def resolve_dtype(dtype, device):
+    """--dtype auto -> "bf16" where native_bf16(device), else "fp32"; "bf16" / "fp32" as given."""
+    return ("bf16" if native_bf16(device) else "fp32") if dtype == "auto" else dtype
 
 
 def find_latest_ckpt(out="out"):
@@ -157,11 +176,13 @@ def table(rows, title):
               + f" {r['epdms']:6.1f}")
 
 
-def summarize(ds, scenes, picks, gt_rank=None, times=None, built=None):
+def summarize(ds, scenes, picks, gt_rank=None, times=None, built=None, per_scene=None):
     """Score picked plans {scene: (8, 3)} with metrics.py; EC against the previous scene's pick.
     built: a dict of ScoringScenes to reuse across calls (plan.py scores the learned model and
     every reference row on the same scenes: the scenes, their lane arrays and the logged
-    expert's scores for the human filter are then built once instead of once per row)."""
+    expert's scores for the human filter are then built once instead of once per row).
+    per_scene: a dict that receives each scene's EPDMS (%) and FDE (m), in the order of scenes
+    (for standard errors and paired comparisons of two runs on the same scenes: report.py)."""
     per = []
     built = {} if built is None else built
 
@@ -185,6 +206,9 @@ def summarize(ds, scenes, picks, gt_rank=None, times=None, built=None):
         out["hit1"], out["hit5"] = float((r < 1).mean() * 100), float((r < 5).mean() * 100)
     out["time_s"] = float(np.median(times)) if times else None
     out["scenes"] = len(scenes)
+    if per_scene is not None:
+        per_scene["epdms"] = [100.0 * r["epdms"] for r in per]
+        per_scene["fde"] = [M.displacement_errors(picks[i], ds.poses[i, K + 1:])["fde"] for i in scenes]
     return out
 
 
@@ -208,7 +232,12 @@ def parse_args(argv=None):
     ap = argparse.ArgumentParser(description="Zero-shot goal-conditioned planning over the trajectory vocabulary.")
     ap.add_argument("--ckpt", default=None, help="checkpoint (default: the most recent out/*/ckpt.pt)")
     ap.add_argument("--data", default=None, help="dataset folder (default: the one the checkpoint was trained on)")
-    ap.add_argument("--vocab", type=int, default=256, help="number of candidates N (256 .. 8192)")
+    ap.add_argument("--vocab", default="256",
+                    help="number of candidates N (256 .. 8192), or a sweep: a comma-separated list (256,512,...,8192) "
+                         "planned in one pass (each scene's rollout covers every size's candidates once; each size "
+                         "picks among its own: the same costs as separate runs up to float rounding, bit for bit when "
+                         "each size and their union are multiples of --batch, as 256,...,8192 with --batch 256); one "
+                         "JSON per size")
     ap.add_argument("--split", default="test", help="train | val | test")
     ap.add_argument("--scenes", type=int, default=0, help="evaluate N evenly spaced scenes (0 = all)")
     ap.add_argument("--perfect-scenes", type=int, default=50,
@@ -219,10 +248,16 @@ def parse_args(argv=None):
     ap.add_argument("--viz", type=int, default=0, help="write K Figure-4 style PNGs")
     ap.add_argument("--json", default=None, help="results path (default <run dir>/plan_vocab<N>_<split>.json)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the random-candidate baseline")
+    ap.add_argument("--costs", default=None, metavar="PATH",
+                    help="also write every scene's costs to PATH (.npz: scene (S,), anchor (U,) the candidates' "
+                         "indices in the vocabulary, costs (S, U+1) with the ground truth's last)")
     ap.add_argument("--distance-sweep", type=int, default=0, metavar="N",
                     help="diagnostic only: on N scenes (of those with goals > 10 m), learned vs perfect cost of the "
                          "ground-truth path scaled by 0.5..1.5 (does the model know how far a candidate goes?)")
-    ap.add_argument("--dtype", default="bf16", choices=("bf16", "fp32"), help="rollout precision (autocast)")
+    ap.add_argument("--dtype", default="auto", choices=("auto", "bf16", "fp32"),
+                    help="rollout precision: bf16 autocast or fp32; auto (default): bf16 where the hardware "
+                         "multiplies bf16 natively (CUDA, CPUs with AMX or AVX512-BF16), else fp32, which "
+                         "runs faster there")
     ap.add_argument("--plain-rollout", action="store_true",
                     help="plan with model.rollout instead of model.plan_rollout (no shared-frame cache, no "
                          "last-frame-only block): same costs up to float rounding, ~1.4x slower; reproduces "
@@ -234,19 +269,45 @@ def parse_args(argv=None):
     return ap.parse_args(argv)
 
 
+def vocab_sizes(text):
+    """--vocab: one size ("256") or a sweep ("256,512,1024") -> a list of distinct ints (checked
+    against the vocabulary by data.subsample_index)."""
+    try:
+        sizes = [int(v) for v in str(text).split(",")]
+    except ValueError:
+        raise ValueError(f"--vocab {text!r}: give a positive integer (256) or a comma-separated list of them "
+                         f"(256,512,1024)") from None
+    if len(set(sizes)) != len(sizes):
+        raise ValueError(f"--vocab {text}: a size is listed twice; list each once")
+    return sizes
+
+
 if __name__ == "__main__":
     args = parse_args()
     if args.batch < 1:
         sys.exit(f"error: --batch {args.batch}: the candidates per rollout call must be a positive integer")
     device = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     try:
+        sizes = vocab_sizes(args.vocab)
         ckpt_path = args.ckpt or find_latest_ckpt()
         model, ckpt = load_model(ckpt_path, device)
         data_dir = args.data or ckpt["data"]
         ds = D.Dataset(data_dir, args.split)
-        vocab = D.subsample_vocab(D.load_vocab(data_dir), args.vocab)        # (N, F, 3)
+        full = D.load_vocab(data_dir)                                         # (V, F, 3), sorted by angle
+        index = {n: D.subsample_index(len(full), n) for n in sizes}           # size n's anchors in full
     except (FileNotFoundError, D.DataError, ValueError) as e:
         sys.exit(f"error: {e}")
+    if len(sizes) > 1 and args.json and "{vocab}" not in args.json:
+        sys.exit(f"error: --json {args.json} with {len(sizes)} vocabulary sizes: put {{vocab}} in the path "
+                 f"(e.g. --json out/sweep/plan_vocab{{vocab}}.json), which becomes each size")
+    if len(sizes) > 1 and args.distance_sweep > 0:
+        sys.exit("error: --distance-sweep plans the ground-truth path's scalings, not the vocabulary: give one --vocab")
+    # A sweep plans every size's candidates in ONE rollout per scene: their union (sorted anchor
+    # indices), of which size n picks among its own, vocab[at[n]]. For one size, vocab is exactly
+    # its subsample and at[n] = 0..n-1: the plain single-size run.
+    union = np.unique(np.concatenate(list(index.values())))                  # (U,) anchor indices
+    vocab = full[union]                                                      # (U, F, 3)
+    at = {n: np.searchsorted(union, index[n]) for n in sizes}                # (n,) positions in vocab
     H, W = ds.frames.shape[1:3]
     if (H, W) != (model.cfg.img_h, model.cfg.img_w):
         sys.exit(f"error: {data_dir} has {H}x{W} frames but the checkpoint expects {model.cfg.img_h}x"
@@ -269,7 +330,9 @@ if __name__ == "__main__":
         # the first two scenes are warm-up).
         torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 16)
         model.predictor = torch.compile(model.predictor)
-    # bf16 matmuls: 2.5x faster planning on this CPU (AMX) and on GPUs; --dtype fp32 to compare.
+    # bf16 matmuls: ~2.5x faster planning than fp32 on a CPU with AMX (Sapphire Rapids) and on GPUs,
+    # but ~2.2x SLOWER on one without native bf16 (a Skylake Xeon), where auto picks fp32 (README Precision).
+    args.dtype = resolve_dtype(args.dtype, device)
     autocast = torch.autocast("cuda" if device.startswith("cuda") else "cpu", dtype=torch.bfloat16,
                               enabled=args.dtype == "bf16")
     if args.distance_sweep > 0:
@@ -282,73 +345,101 @@ if __name__ == "__main__":
         print("perfect  " + " ".join(f"{c:5.2f}" for c in r["perfect"]))
         print(f"mean |argmin s - 1|: learned {r['argmin_err_learned']:.2f}, perfect {r['argmin_err_perfect']:.2f}")
         sys.exit(0)
-    print(f"planning with {variant} ({ckpt_path}) on {len(scenes)} {args.split} scenes, {len(vocab)} candidates, {device}")
+    sweep = len(sizes) > 1
+    print(f"planning with {variant} ({ckpt_path}) on {len(scenes)} {args.split} scenes, "
+          + (f"{len(vocab)} candidates" if not sweep else
+             f"sizes {','.join(map(str, sizes))} ({len(vocab)} distinct candidates in one rollout per scene)")
+          + f", {device}, {args.dtype}")
 
     # --- the world model plans ---------------------------------------------------------------
-    picks, sels, ranks, times, all_costs = {}, {}, {}, [], {}
+    picks, sels, ranks = ({n: {} for n in sizes} for _ in range(3))           # per size, per scene
+    times, all_costs = [], {}
     built = {}                                       # ScoringScenes shared by every summarize()
     run_dir = os.path.dirname(ckpt_path)
     viz_scenes = set(scenes[np.linspace(0, len(scenes) - 1, args.viz).astype(int)]) if args.viz else set()
-    for n, i in enumerate(scenes):
+    for n_done, i in enumerate(scenes):
         frames = scene_frames(ds, i)                                          # context + goal
         cand = np.concatenate([vocab, ds.poses[i, K + 1:][None]])             # + ground truth (hit rate)
         t0 = time.perf_counter()
         with autocast:
             costs = plan_costs(model, frames, ds.actions[i, :K], cand, args.batch, args.plain_rollout)
-        sel = int(np.argmin(costs[:-1]))                                      # Eq. 14 over V_sampled
+        sel = {n: int(np.argmin(costs[at[n]])) for n in sizes}                # Eq. 14 over each V_sampled
         if device.startswith("cuda"):
             torch.cuda.synchronize()
-        if n >= 2:
+        if n_done >= 2:
             times.append(time.perf_counter() - t0)                            # median after warm-up
-        picks[i], sels[i], all_costs[i] = vocab[sel], sel, costs
-        ranks[i] = int((costs[:-1] <= costs[-1]).sum())                       # Eq. 27: ties count against
-        if i in viz_scenes:
-            viz(ds, i, vocab, costs[:-1], vocab[sel], os.path.join(run_dir, f"plan_viz_{i}.png"))
-        if (n + 1) % 100 == 0:
-            print(f"  {n + 1}/{len(scenes)} scenes")
-    results = summarize(ds, scenes, picks, ranks, times, built)
+        all_costs[i] = costs
+        for n in sizes:
+            c = costs[at[n]]                                                  # (n,) size n's candidates
+            picks[n][i], sels[n][i] = vocab[at[n][sel[n]]], sel[n]
+            ranks[n][i] = int((c <= costs[-1]).sum())                         # Eq. 27: ties count against
+            if i in viz_scenes:
+                name = f"plan_viz_{i}.png" if not sweep else f"plan_viz_{i}_vocab{n}.png"
+                viz(ds, i, vocab[at[n]], c, picks[n][i], os.path.join(run_dir, name))
+        if (n_done + 1) % 100 == 0:
+            print(f"  {n_done + 1}/{len(scenes)} scenes")
 
-    # --- reference rows ----------------------------------------------------------------------
-    rng = np.random.default_rng(args.seed)
-    base = {}
-    gt_end = ds.poses[scenes, -1]
-    d_end = np.linalg.norm(vocab[None, :, -1, :2] - gt_end[:, None, :2], axis=-1)  # (S, N)
-    base["pose oracle"] = summarize(ds, scenes, {i: vocab[j] for i, j in zip(scenes, d_end.argmin(1))}, built=built)
+    # --- reference rows, and the perfect world model's costs of every candidate -------------
     cv = {}
     for i in scenes:   # constant velocity: repeat the last logged action a_{t-1}
         a = np.repeat(ds.actions[i, K - 1][None], F, axis=0)
         cv[i] = D.poses_from_actions(a[None])[0]
-    base["constant velocity"] = summarize(ds, scenes, cv, built=built)
-    base["random candidate"] = summarize(ds, scenes, {i: vocab[rng.integers(len(vocab))] for i in scenes}, built=built)
-    if args.perfect_scenes > 0:
-        ps = evenly_spaced(scenes, args.perfect_scenes)
-        pp, pr, rho = {}, {}, []
-        for i in ps:
-            cand = np.concatenate([vocab, ds.poses[i, K + 1:][None]])
-            with autocast:
-                c = perfect_costs(model, ds, i, cand)
-            pp[i], pr[i] = vocab[int(np.argmin(c[:-1]))], int((c[:-1] <= c[-1]).sum())
-            rho.append(rank_corr(all_costs[i], c))
-        base[f"perfect world model ({len(ps)} sc.)"] = summarize(ds, ps, pp, pr, built=built)
-        base[f"learned model, same {len(ps)} sc."] = summarize(ds, ps, picks, ranks, built=built)
-        # The diagnostic that says WHY a model plans as it does: does it order the candidates as
-        # the true futures do? 1 = the perfect model's ranking, 0 = unrelated.
-        results["cost_rank_corr"] = float(np.mean(rho))
-        print(f"rank correlation of the learned costs with the perfect world model's (Spearman, "
-              f"{len(ps)} scenes): {results['cost_rank_corr']:.3f}")
+    cv_row = summarize(ds, scenes, cv, built=built)
+    ps = evenly_spaced(scenes, args.perfect_scenes) if args.perfect_scenes > 0 else []
+    perfect = {}
+    for i in ps:
+        with autocast:
+            perfect[i] = perfect_costs(model, ds, i, np.concatenate([vocab, ds.poses[i, K + 1:][None]]))
 
-    results.update(vocab=len(vocab), model=variant, ckpt=ckpt_path, split=args.split, device=device, dtype=args.dtype,
-                   rollout="plain" if args.plain_rollout else "plan_rollout",
-                   # per scene: the picked vocabulary index and the ground truth's rank (compare two runs)
-                   per_scene=dict(scene=[int(i) for i in scenes], pick=[sels[i] for i in scenes],
-                                  gt_rank=[ranks[i] for i in scenes]),
-                   baselines=base)
-    table([(variant + (" + rollout" if ckpt["config"]["rollout"] else ""), results)] + list(base.items()),
-          f"zero-shot planning, {args.split} split, {len(vocab)} candidates ({device})")
-    path = args.json or os.path.join(run_dir, f"plan_vocab{len(vocab)}_{args.split}.json")
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump(results, fh, indent=1)
-    os.replace(tmp, path)
-    print(f"\nwrote {path}")
+    gt_end = ds.poses[scenes, -1]
+    for n in sizes:
+        per_scene = {}
+        results = summarize(ds, scenes, picks[n], ranks[n], None if sweep else times, built, per_scene)
+        V = vocab[at[n]]                                                      # (n, F, 3)
+        base = {}
+        d_end = np.linalg.norm(V[None, :, -1, :2] - gt_end[:, None, :2], axis=-1)  # (S, n)
+        base["pose oracle"] = summarize(ds, scenes, {i: V[j] for i, j in zip(scenes, d_end.argmin(1))}, built=built)
+        base["constant velocity"] = cv_row
+        rng = np.random.default_rng(args.seed)                                # the same draws for every size
+        base["random candidate"] = summarize(ds, scenes, {i: V[rng.integers(len(V))] for i in scenes}, built=built)
+        if len(ps):
+            pp, pr, rho = {}, {}, []
+            for i in ps:
+                c = perfect[i][at[n]]
+                pp[i], pr[i] = V[int(np.argmin(c))], int((c <= perfect[i][-1]).sum())
+                rho.append(rank_corr(np.append(all_costs[i][at[n]], all_costs[i][-1]), np.append(c, perfect[i][-1])))
+            base[f"perfect world model ({len(ps)} sc.)"] = summarize(ds, ps, pp, pr, built=built)
+            base[f"learned model, same {len(ps)} sc."] = summarize(ds, ps, picks[n], ranks[n], built=built)
+            # The diagnostic that says WHY a model plans as it does: does it order the candidates as
+            # the true futures do? 1 = the perfect model's ranking, 0 = unrelated.
+            results["cost_rank_corr"] = float(np.mean(rho))
+            print(f"rank correlation of the learned costs with the perfect world model's (Spearman, "
+                  f"{len(ps)} scenes, {n} candidates): {results['cost_rank_corr']:.3f}")
+
+        results.update(vocab=n, model=variant, ckpt=ckpt_path, split=args.split, device=device, dtype=args.dtype,
+                       rollout="plain" if args.plain_rollout else "plan_rollout",
+                       # per scene: the picked vocabulary index, the ground truth's rank, EPDMS and FDE
+                       # (compare two runs scene by scene)
+                       per_scene=dict(scene=[int(i) for i in scenes], pick=[sels[n][i] for i in scenes],
+                                      gt_rank=[ranks[n][i] for i in scenes], **per_scene),
+                       baselines=base)
+        if sweep:  # time_s is None: each scene planned all sizes at once (bench.py times each size)
+            results["sweep"] = dict(sizes=sizes, candidates=len(vocab), time_s=float(np.median(times)) if times else None)
+        table([(variant + (" + rollout" if ckpt["config"]["rollout"] else ""), results)] + list(base.items()),
+              f"zero-shot planning, {args.split} split, {n} candidates ({device})")
+        path = (args.json.format(vocab=n) if args.json else
+                os.path.join(run_dir, f"plan_vocab{n}_{args.split}.json"))
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        tmp = path + ".tmp"
+        with open(tmp, "w") as fh:
+            json.dump(results, fh, indent=1)
+        os.replace(tmp, path)
+        print(f"\nwrote {path}")
+    if args.costs:  # the raw material of every number above, for analyses of one's own
+        tmp = args.costs + ".tmp.npz"
+        np.savez(tmp, scene=np.asarray(scenes), anchor=union, costs=np.stack([all_costs[i] for i in scenes]))
+        os.replace(tmp, args.costs)
+        print(f"wrote {args.costs}")
+    if sweep:
+        print(f"\nsweep: {np.median(times) if times else float('nan'):.3f} s per scene for the {len(vocab)} candidates "
+              f"of all {len(sizes)} sizes ({device})")

@@ -87,6 +87,24 @@ def cell(s, digits=1):
     return f"{m:.{digits}f}" if n == 1 else f"{m:.{digits}f} ± {sd:.{digits}f}"
 
 
+def se(p, key, digits):
+    """' ± SE' of a plan's mean over its scenes (the standard error, std/sqrt(n), ddof 1), from its
+    per-scene values; '' for a plan that did not store them (plan.py before the twenty-seventh session)."""
+    v = p.get("per_scene", {}).get(key)
+    return f" ± {np.std(v, ddof=1) / np.sqrt(len(v)):.{digits}f}" if v and len(v) > 1 else ""
+
+
+def paired(p, ref, key, digits):
+    """Plan p minus plan ref, scene by scene (the same scenes), as 'mean ± SE'; '–' for ref itself or
+    without per-scene values. Paired, the scene-to-scene spread cancels: what is left is the effect of
+    the difference between the two runs (here, the number of candidates)."""
+    a, b = (q.get("per_scene", {}) for q in (p, ref))
+    if p is ref or key not in a or key not in b or a["scene"] != b["scene"]:
+        return "–"
+    d = np.asarray(a[key]) - np.asarray(b[key])
+    return f"{d.mean():+.{digits}f} ± {d.std(ddof=1) / np.sqrt(len(d)):.{digits}f}"
+
+
 def md_table(header, rows):
     return "\n".join(["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] +
                      ["| " + " | ".join(str(c) for c in r) + " |" for r in rows])
@@ -195,18 +213,28 @@ def report(out):
     # pass made it (reproduce.sh swept that model until the sixteenth session).
     for folder, key, model, required in (("ad-e2e-jepa-rollout-sweep-s0", "sweep", "the `--rollout` model", True),
                                          ("ad-e2e-jepa-sweep-s0", "sweep_single_step", "the single-step model", False)):
-        rows, res[key] = [], {}
+        rows, res[key], first, one_pass = [], {}, None, None
         for path in sorted(glob.glob(os.path.join(out, folder, "plan_vocab*_test.json")),
                            key=lambda p: int(re.search(r"vocab(\d+)", p).group(1))):
             p = load(path, missing)
             res[key][p["vocab"]] = p
-            rows.append([p["vocab"], f"{p['epdms']:.1f}", f"{p['epdms_dagger']:.1f}", f"{p['fde']:.2f}",
-                         f"{p['hit1']:.0f} / {p['hit5']:.0f}", f"{p['time_s']:.2f}", f"{p['baselines']['pose oracle']['fde']:.2f}"])
+            first = first or p                         # the smallest size: the paired differences' reference
+            one_pass = p.get("sweep", one_pass)        # plan.py --vocab 256,...,8192: all sizes in one pass
+            rows.append([p["vocab"], f"{p['epdms']:.1f}" + se(p, "epdms", 1), f"{p['epdms_dagger']:.1f}",
+                         f"{p['fde']:.2f}" + se(p, "fde", 2), paired(p, first, "epdms", 1), paired(p, first, "fde", 2),
+                         f"{p['hit1']:.0f} / {p['hit5']:.0f}", "–" if p["time_s"] is None else f"{p['time_s']:.2f}",
+                         f"{p['baselines']['pose oracle']['fde']:.2f}"])
         if required and not rows:                      # reproduce.sh's sweep: its first plan is missing
             missing.append(os.path.join(out, folder, "plan_vocab256_test.json"))
         if rows:
             md += [f"## More candidates, {model} (seed 0, {p['scenes']} test scenes)\n",
-                   md_table(["N", "EPDMS", "EPDMS†", "FDE (m)", "hit@1/5 (%)", "s / scene", "pose oracle FDE (m)"], rows), ""]
+                   md_table(["N", "EPDMS", "EPDMS†", "FDE (m)", f"ΔEPDMS vs {first['vocab']}",
+                             f"ΔFDE vs {first['vocab']} (m)", "hit@1/5 (%)", "s / scene", "pose oracle FDE (m)"], rows),
+                   "", "± the standard error of the mean over the scenes; Δ: the paired difference with the first "
+                       "row on the same scenes (± its standard error)."
+                   + (f" One pass planned every size (`plan.py --vocab {','.join(map(str, one_pass['sizes']))}`: "
+                      f"{one_pass['candidates']} candidates per scene, each size picking among its own), so no "
+                      f"size's own time was measured: the speed table times each." if one_pass else ""), ""]
 
     # --- Table 3: imitation learning on the frozen encoder ---------------------------------------
     rows, res["transfer"] = [], {}
@@ -249,7 +277,8 @@ def report(out):
     if b:
         res["bench"] = b
         rows = [[r["model"], r["vocab"], f"{r['time_s']:.3f}", f"{r['rollout_gflops']:.0f}", f"{100 * r['mfu']:.1f}"] for r in b["plan"]]
-        md += ["## Speed (`bench.py`)\n", md_table(["model", "N", "s / scene", "rollout GFLOP/s", "% of bf16 matmul peak"], rows), "",
+        md += ["## Speed (`bench.py`)\n", md_table(["model", "N", "s / scene", "rollout GFLOP/s",
+                                                       f"% of {b.get('dtype', 'bf16')} matmul peak"], rows), "",
                f"Speedup over JEPA-WM: {', '.join(f'{v:.1f}x at N = {k}' for k, v in b['speedup_vs_jepa_wm'].items())}; "
                f"matmul peak {b['matmul_gflops_float32']:.0f} GFLOP/s fp32, {b['matmul_gflops_bfloat16']:.0f} bf16; "
                f"training step {1000 * b['train']['step_s']:.0f} ms ({b['train']['samples_per_s']:.0f} samples/s, "

@@ -18,8 +18,12 @@
 # "How these numbers were made"): the build ~6 min (generation and vocabulary 3.5, encoding the
 # frames once 2-3); matched rows 44 min (the three baselines' training dominates); the main rows
 # ~40 min a seed (training 21-23 min, three 660-scene plans 5.5-6 min each); the default on the
-# matched scenes 0.4 min; candidate sweep 11 min; transfer 2.4 + 5 min a seed (random, pretrained
-# arm); bench 3.3 min. SEEDS=1: ~2 h; SEEDS=3: ~3.5 h.
+# matched scenes 0.4 min; candidate sweep 11 min as six runs, ~5 by its
+# per-scene times as the one pass below; transfer 2.4 + 5 min a seed (random, pretrained
+# arm); bench 3.3 min. SEEDS=1: ~2 h; SEEDS=3: ~3.5 h. Those hosts had AMX: plan.py and bench.py
+# plan in bf16 there and in fp32 on a CPU without native bf16 (--dtype auto), whose plans then
+# differ from the Results within bf16's rounding noise; such a host (a Skylake Xeon) ran 2.5-3x
+# slower at everything.
 #
 # Resumable: the ~3.5 h of SEEDS=3 rarely fit one sitting, so rerunning the script after an
 # interruption (Ctrl-C, a crash, a closed laptop) picks up where it stopped. A step whose output
@@ -143,10 +147,12 @@ once "$OUT/ad-e2e-jepa-s0/plan_vocab256_test$PLAN_DENSE.json" \
 # Table 1, lower part: more candidates for the rollout model (seed 0), on SWEEP_SCENES scenes, as the
 # paper sweeps its + rollout model (passes before the sixteenth session swept the single-step
 # model into ad-e2e-jepa-sweep-s0; report.py shows that sweep too where it exists).
-for n in 256 512 1024 2048 4096 8192; do
-  once "$OUT/ad-e2e-jepa-rollout-sweep-s0/plan_vocab${n}_test.json" \
-    python plan.py "${PLAN[@]}" --ckpt "$OUT/ad-e2e-jepa-rollout-s0/ckpt.pt" --vocab "$n" --scenes "$SWEEP_SCENES" --perfect-scenes 0
-done
+# One pass plans all six sizes: each scene's rollout covers the 8192 anchors (which hold every
+# smaller size's) and each size picks among its own, the costs bit for bit those of six separate
+# runs in calls of 256 (tested), in under half their time. The largest size's JSON is written last.
+once "$OUT/ad-e2e-jepa-rollout-sweep-s0/plan_vocab8192_test.json" \
+  python plan.py "${PLAN[@]}" --ckpt "$OUT/ad-e2e-jepa-rollout-s0/ckpt.pt" --vocab 256,512,1024,2048,4096,8192 \
+    --scenes "$SWEEP_SCENES" --perfect-scenes 0 --json "$OUT/ad-e2e-jepa-rollout-sweep-s0/plan_vocab{vocab}_test.json"
 # Table 3: transfer, both arms, SEEDS seeds each (rerun if an earlier pass used another SEEDS).
 for arm in pretrained random; do
   j="$OUT/transfer_$arm/transfer.json"

@@ -110,6 +110,46 @@ def test_plan_script_end_to_end(tiny_data, tiny_ckpt, tmp_path, script_error):
         assert msg in err, (bad, err)
 
 
+def test_a_sweep_plans_each_size_as_its_own_run(tiny_data, tiny_ckpt, tmp_path, script_error):
+    # One pass over sizes 16, 32 and 64 (the whole tiny vocabulary, so every size's candidates are
+    # among them) against a run of size 32 alone. In calls of 16 candidates both pass the predictor
+    # the same shapes (64 + 1 and 32 + 1 rows: calls of 16 and one of 1), so size 32's costs, and
+    # so its picks, ranks, scores and reference rows, must be the separate run's bit for bit.
+    flags = ["--ckpt", tiny_ckpt, "--data", tiny_data, "--scenes", "6", "--perfect-scenes", "2",
+             "--plain-rollout", "--batch", "16", "--dtype", "fp32"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    r = subprocess.run([sys.executable, "plan.py", *flags, "--vocab", "16,32,64", "--json",
+                        str(tmp_path / "sweep{vocab}.json")], capture_output=True, text=True, cwd=ROOT, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    r = subprocess.run([sys.executable, "plan.py", *flags, "--vocab", "32", "--json", str(tmp_path / "alone.json"),
+                        "--costs", str(tmp_path / "costs.npz")], capture_output=True, text=True, cwd=ROOT, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    sweep = {n: json.load(open(tmp_path / f"sweep{n}.json")) for n in (16, 32, 64)}
+    alone = json.load(open(tmp_path / "alone.json"))
+    assert [sweep[n]["vocab"] for n in (16, 32, 64)] == [16, 32, 64]
+    assert sweep[32]["time_s"] is None and sweep[32]["sweep"]["candidates"] == 64 and alone["time_s"] > 0
+    for k in set(alone) - {"time_s"}:
+        assert sweep[32][k] == alone[k], k
+    c = np.load(tmp_path / "costs.npz")                  # the costs behind the picks and the ranks
+    assert c["costs"].shape == (6, 33) and list(c["scene"]) == alone["per_scene"]["scene"]
+    assert list(c["costs"][:, :-1].argmin(1)) == alone["per_scene"]["pick"]
+    assert list((c["costs"][:, :-1] <= c["costs"][:, -1:]).sum(1)) == alone["per_scene"]["gt_rank"]
+    assert np.array_equal(c["anchor"], D.subsample_index(64, 32))
+    assert len(alone["per_scene"]["fde"]) == len(alone["per_scene"]["epdms"]) == alone["scenes"] == 6
+    assert np.isclose(np.mean(alone["per_scene"]["fde"]), alone["fde"])          # the mean of its scenes
+    assert np.isclose(np.mean(alone["per_scene"]["epdms"]), alone["epdms"])
+    # size 64 is the whole vocabulary, which holds every smaller size's candidates: its pose oracle
+    # (the nearest candidate to the true final pose) is at least as close as theirs
+    assert sweep[64]["baselines"]["pose oracle"]["fde"] <= min(sweep[n]["baselines"]["pose oracle"]["fde"]
+                                                                for n in (16, 32)) + 1e-12
+    for bad, msg in ((["--vocab", "16,16"], "listed twice"), (["--vocab", "16,x"], "comma-separated list"),
+                     (["--vocab", "16,100000"], "larger than the vocabulary"),
+                     (["--vocab", "16,32", "--json", str(tmp_path / "one.json")], "{vocab}"),
+                     (["--vocab", "16,32", "--distance-sweep", "2"], "give one --vocab")):
+        err = script_error("plan.py", "--ckpt", tiny_ckpt, "--data", tiny_data, *bad)
+        assert msg in err, (bad, err)
+
+
 def test_rank_corr_and_distance_sweep(tiny_data):
     a = np.array([3.0, 1.0, 2.0, 5.0])
     assert np.isclose(P.rank_corr(a, 10 * a + 1), 1.0) and np.isclose(P.rank_corr(a, -a), -1.0)
@@ -123,3 +163,16 @@ def test_rank_corr_and_distance_sweep(tiny_data):
     assert r["scenes"] == len(far) > 0
     assert r["argmin_err_perfect"] == 0.0 and r["perfect"][r["scales"].index(1.0)] == 0.0
     assert max(r["learned"]) <= 1.0 + 1e-6 and len(r["learned"]) == len(r["scales"])
+
+
+def test_auto_dtype_is_bf16_only_where_the_hardware_multiplies_bf16(monkeypatch):
+    # without AMX or AVX512-BF16, bf16 matmuls are emulated and slower than fp32 (README Planning)
+    for caps, want in (({"amx_bf16": True, "avx512_bf16": False}, "bf16"), ({"avx512_bf16": True}, "bf16"),
+                       ({"amx_bf16": False, "avx512_bf16": False, "avx512_f": True}, "fp32"), ({}, "fp32")):
+        monkeypatch.setattr(torch.cpu, "get_capabilities", lambda caps=caps: caps)
+        assert P.resolve_dtype("auto", "cpu") == want, caps
+        assert P.resolve_dtype("bf16", "cpu") == "bf16" and P.resolve_dtype("fp32", "cpu") == "fp32"
+    for ok, want in ((True, "bf16"), (False, "fp32")):
+        monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda ok=ok: ok)
+        assert P.resolve_dtype("auto", "cuda:0") == want
+    assert P.resolve_dtype("auto", "mps") == "fp32"

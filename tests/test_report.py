@@ -56,6 +56,24 @@ def test_main_rows_are_mean_and_std_over_seeds_and_sweep_is_ordered_by_n(tmp_pat
     assert any(p.endswith("ad-e2e-jepa-rollout-sweep-s0/plan_vocab256_test.json") for p in res["missing"])
 
 
+def test_the_sweep_gives_standard_errors_and_paired_differences_from_the_scenes(tmp_path):
+    # two sizes of a one-pass sweep (plan.py --vocab 256,512) on the same three scenes, by hand:
+    # EPDMS 50, 60, 70 and 55, 60, 80; the SE of the first is std([50, 60, 70], ddof 1) / sqrt(3) =
+    # 10 / 1.732 = 5.77, the paired difference 5, 0, 10: mean +5, SE 5 / 1.732 = 2.89
+    out = str(tmp_path)
+    one_pass = dict(sizes=[256, 512], candidates=767, time_s=1.5)
+    for n, ep, fde in ((256, [50.0, 60.0, 70.0], [4.0, 5.0, 6.0]), (512, [55.0, 60.0, 80.0], [4.0, 4.0, 4.0])):
+        p = dict(fake_plan(np.mean(ep), vocab=n, scenes=3), time_s=None, sweep=one_pass,
+                 fde=np.mean(fde), per_scene=dict(scene=[0, 5, 9], epdms=ep, fde=fde))
+        write(f"{out}/ad-e2e-jepa-rollout-sweep-s0/plan_vocab{n}_test.json", p)
+    res, md = R.report(out)
+    row256, row512 = (next(line for line in md.splitlines() if line.startswith(f"| {n} |")) for n in (256, 512))
+    assert "| 60.0 ± 5.8 |" in row256 and "| 5.00 ± 0.58 |" in row256 and "| – | – |" in row256
+    assert "| 65.0 ± 7.6 |" in row512 and "| +5.0 ± 2.9 | -1.00 ± 0.58 |" in row512
+    assert "`plan.py --vocab 256,512`: 767 candidates per scene" in md
+    assert row512.count("| – |") == 1                                # its own time: not measured in one pass
+
+
 def test_cli_refuses_a_folder_that_does_not_exist(tmp_path, script_error):
     assert "run `bash reproduce.sh` first" in script_error("report.py", tmp_path / "nope")
 

@@ -44,9 +44,9 @@ def test_fresh_run_order_and_dependencies(tmp_path):
     r, calls = run_script(tmp_path, out, seeds=2)
     assert r.returncode == 0, r.stderr
     scripts = [c[0] for c in calls]
-    # 4 matched rows + 3 main rows x 2 seeds; 4 + 3 x 2 + 1 + 6 plans; 2 transfer arms; bench; report
+    # 4 matched rows + 3 main rows x 2 seeds; 4 + 3 x 2 + 1 + 1 plans; 2 transfer arms; bench; report
     assert scripts.count("train.py") == 4 + 3 * 2
-    assert scripts.count("plan.py") == 4 + 3 * 2 + 1 + 6
+    assert scripts.count("plan.py") == 4 + 3 * 2 + 1 + 1          # the sweep: one pass over six sizes
     assert scripts.count("transfer.py") == 2 and scripts.count("bench.py") == 1
     assert scripts[0] == "data.py" and scripts[-1] == "report.py"
     trained = set()
@@ -63,6 +63,10 @@ def test_fresh_run_order_and_dependencies(tmp_path):
         for run in ("ad-e2e-jepa", "ad-e2e-jepa-rollout", "ad-e2e-jepa-nosigreg"):
             assert names[f"{run}-s{s}"] == str(s)
     assert all(flag(c, "--seeds") == "2" for c in calls if c[0] == "transfer.py")
+    # the sweep is one pass over the six sizes, each written to the file report.py reads
+    sweep = [c for c in calls if c[0] == "plan.py" and "," in flag(c, "--vocab")]
+    assert len(sweep) == 1 and flag(sweep[0], "--vocab") == "256,512,1024,2048,4096,8192"
+    assert flag(sweep[0], "--json") == str(out / "ad-e2e-jepa-rollout-sweep-s0" / "plan_vocab{vocab}_test.json")
     # the README's Results were planned with the plain rollout in calls of 256 candidates: every
     # plan regenerates them so
     assert all("--plain-rollout" in c and flag(c, "--batch") == "256" for c in calls if c[0] == "plan.py")
@@ -87,7 +91,7 @@ def test_rerun_skips_finished_and_resumes_interrupted(tmp_path):
     resumed = [flag(c, "--name") for c in calls if "--resume" in c]
     assert resumed == ["ad-e2e-jepa-s0"]
     plans = [flag(c, "--ckpt") for c in calls if c[0] == "plan.py"]
-    assert str(out / "lewm-300-s0" / "ckpt.pt") not in plans and len(plans) == 4 + 3 + 1 + 6 - 1
+    assert str(out / "lewm-300-s0" / "ckpt.pt") not in plans and len(plans) == 4 + 3 + 1 + 1 - 1
     arms = [flag(c, "--projector") for c in calls if c[0] == "transfer.py"]
     assert arms == ["random"]
     # SEEDS=2 later: the 1-seed transfer result is stale and reruns; the seed-0 runs stay skipped
