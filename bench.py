@@ -135,7 +135,10 @@ def main():
         print(f"  plan {label:22s} N={n:5d}: {t:8.3f} s/scene  {flops / t / 1e9:7.1f} GFLOP/s "
               f"({100 * flops / t / 1e9 / peak_plan:4.1f} % of {args.dtype} matmul)")
 
-    vocab = [int(v) for v in args.vocab.split(",")]
+    try:
+        vocab = P.vocab_sizes(args.vocab)                # the same list plan.py --vocab takes
+    except ValueError as e:
+        raise SystemExit(f"error: {e}")
     for variant in ("ad-e2e-jepa", "jepa-wm"):
         m = WorldModel(ModelConfig(variant=variant)).to(dev).eval()
         for n in vocab:

@@ -363,19 +363,19 @@ if __name__ == "__main__":
         t0 = time.perf_counter()
         with autocast:
             costs = plan_costs(model, frames, ds.actions[i, :K], cand, args.batch, args.plain_rollout)
-        sel = {n: int(np.argmin(costs[at[n]])) for n in sizes}                # Eq. 14 over each V_sampled
+        own = {n: costs[at[n]] for n in sizes}                                # (n,) each size's candidates' costs
+        sel = {n: int(np.argmin(own[n])) for n in sizes}                      # Eq. 14 over each V_sampled
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         if n_done >= 2:
             times.append(time.perf_counter() - t0)                            # median after warm-up
         all_costs[i] = costs
         for n in sizes:
-            c = costs[at[n]]                                                  # (n,) size n's candidates
             picks[n][i], sels[n][i] = vocab[at[n][sel[n]]], sel[n]
-            ranks[n][i] = int((c <= costs[-1]).sum())                         # Eq. 27: ties count against
+            ranks[n][i] = int((own[n] <= costs[-1]).sum())                    # Eq. 27: ties count against
             if i in viz_scenes:
                 name = f"plan_viz_{i}.png" if not sweep else f"plan_viz_{i}_vocab{n}.png"
-                viz(ds, i, vocab[at[n]], c, picks[n][i], os.path.join(run_dir, name))
+                viz(ds, i, vocab[at[n]], own[n], picks[n][i], os.path.join(run_dir, name))
         if (n_done + 1) % 100 == 0:
             print(f"  {n_done + 1}/{len(scenes)} scenes")
 
