@@ -1263,27 +1263,48 @@ def build_vocab(futures, k, seed=0, iters=25):
     if k > len(X):
         raise DataError(f"cannot make {k} clusters from {len(X)} trajectories: ask for at most {len(X)}")
     rng = np.random.default_rng(seed)
-    # k-means++: each new center is drawn with probability proportional to D(x)^2.
+    # k-means++: each new center is drawn with probability proportional to D(x)^2, the squared
+    # distance to the nearest center so far.
     C = np.empty((k, X.shape[1]))
     C[0] = X[rng.integers(len(X))]
-    d2 = ((X - C[0]) ** 2).sum(1)
+    # d2 is updated k - 1 times with ||x - c||^2 over all S rows. ((X - c) ** 2).sum(1) spends most
+    # of its time in numpy's per-row sums of 24 numbers; over the transposed points (24 contiguous
+    # rows of S) the same sum is 24 vector operations, ~2.2x faster (8192 centers over 47,520
+    # futures: ~30 against ~70 s on a 2.0 GHz Skylake core). The sum runs in another order, so d2
+    # can differ in its last bit (relative 1e-15); the draws below, and so the vocabulary, came out
+    # the same on the default dataset (vocab.npy equal to the one-line version's).
+    XT = np.ascontiguousarray(X.T)                                              # (24, S)
+    d2, sq = np.empty(len(X)), np.empty(len(X))
+
+    def sq_dist(c, out):                                                        # out = ||X - c||^2, (S,)
+        np.subtract(XT[0], c[0], out=out)
+        np.square(out, out=out)
+        for i in range(1, len(c)):
+            np.subtract(XT[i], c[i], out=sq)
+            np.square(sq, out=sq)
+            out += sq
+    sq_dist(C[0], d2)
+    new = np.empty(len(X))
     for j in range(1, k):
         total = d2.sum()
         p = d2 / total if total > 0 else np.full(len(X), 1 / len(X))
         C[j] = X[rng.choice(len(X), p=p)]
-        d2 = np.minimum(d2, ((X - C[j]) ** 2).sum(1))
+        sq_dist(C[j], new)
+        np.minimum(d2, new, out=d2)
     xx = (X ** 2).sum(1)
+    X_2 = -2 * X                                                               # (S, 24), exact
+    buf = np.empty((min(256, len(X)), k))
     for _ in range(iters):
         assign = np.empty(len(X), int)
         dist = np.empty(len(X))
         cc = (C ** 2).sum(1)
         for a in range(0, len(X), 256):                                        # chunked (S, k) distances
-            # ||x - c||^2 = ||x||^2 - 2 x.c + ||c||^2, built in place in one (256, k) array instead
-            # of three temporaries (scaling by -2 is exact: the bits of the one-line expression).
-            # 256 rows x 8192 anchors (16 MB) stay in the CPU's cache through the four passes over
-            # them; 4096-row chunks (268 MB) went to memory and back each pass: 2.5x slower, same bits.
-            D = X[a:a + 256] @ C.T                                              # (chunk, k)
-            D *= -2
+            # ||x - c||^2 = ||x||^2 - 2 x.c + ||c||^2, built in place in one (256, k) buffer instead
+            # of three temporaries. (-2 x).c is -2 (x.c) bit for bit (scaling by 2 is exact), so the
+            # -2 comes with the matmul instead of a pass of its own: the bits of the one-line expression.
+            # 256 rows x 8192 anchors (16 MB) stay in the CPU's cache through the passes over them;
+            # 4096-row chunks (268 MB) went to memory and back each pass: 2.5x slower, same bits.
+            D = np.matmul(X_2[a:a + 256], C.T, out=buf[:len(X_2[a:a + 256])])   # (chunk, k)
             D += xx[a:a + 256, None]
             D += cc[None]
             assign[a:a + 256] = D.argmin(1)

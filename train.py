@@ -358,7 +358,10 @@ def action_ranking(model, ds, feats, device, variant, n=64, seed=0):
 
 
 def save_atomic(obj, path):
-    tmp = path + ".tmp"
+    # The temporary name is the writer's own: two runs on one dataset at the same time (two seeds
+    # side by side, or the test suite's parallel runs) may both write its feature cache, and with
+    # one shared name the second would truncate the file the first is about to rename into place.
+    tmp = f"{path}.tmp-{os.getpid()}"
     torch.save(obj, tmp)
     os.replace(tmp, path)                  # atomic on POSIX: a crash never leaves half a file
 
@@ -452,7 +455,9 @@ def parse_args(argv=None):
     ap.add_argument("--stop-at-step", type=int, default=None,
                     help="save a checkpoint and exit at this step, as if interrupted (tests resume with it)")
     ap.add_argument("--device", default="auto", help="auto | cpu | cuda | mps")
-    ap.add_argument("--compile", action="store_true", help="torch.compile the model")
+    ap.add_argument("--compile", action="store_true",
+                    help="torch.compile the predictor (fuses its elementwise work; a one-off compile of minutes "
+                         "on a CPU; needs a C++ compiler on CPU; not bit-identical to eager)")
     ap.add_argument("--pred-depth", type=int, default=None, help="predictor depth (default from model.py)")
     ap.add_argument("--pred-dim", type=int, default=None, help="predictor width (default from model.py)")
     ap.add_argument("--adaln-init", default=None, help="zero | small (modulation layer init)")
@@ -732,7 +737,20 @@ if __name__ == "__main__":
     sigreg = SIGReg(num_directions=args.sigreg_directions).to(device)
     objective = core = Objective(model, cfg, sigreg)  # core.cfg is switched per phase
     if args.compile:
-        objective = torch.compile(objective)
+        # The predictor alone is compiled, in place (nn.Module.compile keeps the state dict's keys,
+        # so checkpoints load without --compile), as plan.py --compile does. Compiling the whole
+        # objective does not work: its .item() logging and the ranking term's numpy pose check break
+        # the graph, and torch 2.13 then fails replaying a view of the projected latents across the
+        # break (a RuntimeError in aot_autograd's alias replay). The predictor is where the fusion
+        # pays: its elementwise work (LayerNorm, AdaLN modulation, RoPE, GELU, gates) dominates at
+        # the toy's width. It is called with several signatures (the single-step window; in the
+        # rollout phase the teacher-forced batch, the rollout's calls with and without gradient,
+        # the ranking term's shared-context calls with n_shared = 3..0), one graph each, so
+        # dynamo's recompile limit (8) is raised. Measured on 2 CPU cores (README Training): the
+        # single-step steps as fast as eager, the rollout-phase steps ~1.35x faster, after a
+        # compile of minutes: about even over the default recipe on a CPU.
+        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 32)
+        model.predictor.compile()
     if ddp:
         objective = DDP(objective, device_ids=[int(os.environ["LOCAL_RANK"])] if device.startswith("cuda") else None)
     n_train = sum(p.numel() for p in params)

@@ -56,3 +56,20 @@ def script_error():
             torch.set_rng_state(saved[1]); torch.set_num_threads(saved[2]); os.chdir(saved[3])
         raise AssertionError(f"{script} {argv} ran to the end instead of refusing its input")
     return refused
+
+
+@pytest.fixture
+def parallel():
+    """parallel(f, g, ...): call the functions of no arguments at the same time, one thread each,
+    and return their results in order (the first exception is raised again here). For the tests'
+    train.py and plan.py subprocesses, which each run on one thread (OMP_NUM_THREADS=1): the suite
+    is otherwise serial (its user time equals its wall time), so independent runs side by side use
+    the second core. An in-process script (script_error) does not go in them: it changes sys.argv
+    and the working directory, which every thread shares."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def run(*fns):
+        with ThreadPoolExecutor(len(fns)) as pool:
+            futures = [pool.submit(fn) for fn in fns]
+            return [f.result() for f in futures]
+    return run

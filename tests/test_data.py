@@ -200,6 +200,33 @@ def test_determinism_and_worker_count(tiny_data, tmp_path):
     assert np.array_equal(v1, v2)
 
 
+def test_vocab_is_the_textbook_kmeans(tiny_data):
+    # build_vocab's fast paths (k-means++ distances over the transposed points, the chunked Lloyd
+    # distances with the -2 inside the matmul) against k-means written the plain way: the same
+    # draws from the same generator, so the same anchors
+    fut = D.Dataset(tiny_data, "train", load_frames=False).poses[:, D.K + 1:]
+    X, k = fut.reshape(len(fut), -1).astype(np.float64), 64
+    rng = np.random.default_rng(5)
+    C = np.empty((k, X.shape[1]))
+    C[0] = X[rng.integers(len(X))]
+    d2 = ((X - C[0]) ** 2).sum(1)
+    for j in range(1, k):
+        C[j] = X[rng.choice(len(X), p=d2 / d2.sum())]
+        d2 = np.minimum(d2, ((X - C[j]) ** 2).sum(1))
+    for _ in range(25):
+        dist = ((X[:, None] - C[None]) ** 2).sum(-1)                       # (S, k)
+        assign = dist.argmin(1)
+        counts = np.bincount(assign, minlength=k)
+        sums = np.zeros_like(C)
+        np.add.at(sums, assign, X)
+        empty = np.flatnonzero(counts == 0)
+        C = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], C)
+        C[empty] = X[np.argsort(-dist[np.arange(len(X)), assign])[:len(empty)]]
+    V = C.reshape(k, D.F, 3)
+    want = V[np.argsort(D.endpoint_angle(V), kind="stable")]
+    assert np.allclose(D.build_vocab(fut, k, seed=5), want, rtol=0, atol=1e-9)
+
+
 def test_vocab_sort_and_subsample(tiny_data):
     V = D.load_vocab(tiny_data)
     assert V.shape == (64, D.F, 3)

@@ -86,11 +86,16 @@ def test_candidate_actions_round_trip():
     assert np.allclose(D.poses_from_actions(P.candidate_actions(V)), V)
 
 
-def test_plan_script_end_to_end(tiny_data, tiny_ckpt, tmp_path, script_error):
+def test_plan_script_end_to_end(tiny_data, tiny_ckpt, tmp_path, script_error, parallel):
     js = str(tmp_path / "r.json")
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "plan.py"), "--ckpt", tiny_ckpt, "--data", tiny_data,
-                        "--vocab", "16", "--perfect-scenes", "2", "--viz", "1", "--json", js],
-                       capture_output=True, text=True, cwd=ROOT, env=dict(os.environ, OMP_NUM_THREADS="1"))
+
+    def plan(*flags):
+        return subprocess.run([sys.executable, os.path.join(ROOT, "plan.py"), "--ckpt", tiny_ckpt, "--data", tiny_data,
+                               "--vocab", "16", *flags], capture_output=True, text=True, cwd=ROOT,
+                              env=dict(os.environ, OMP_NUM_THREADS="1"))
+    # the planning run and the distance sweep side by side (independent runs of one thread each)
+    r, r_sweep = parallel(lambda: plan("--perfect-scenes", "2", "--viz", "1", "--json", js),
+                          lambda: plan("--distance-sweep", "2"))
     assert r.returncode == 0, r.stderr[-3000:]
     res = json.load(open(js))
     for k in ("epdms", "epdms_dagger", "nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "fde", "dx", "dy",
@@ -99,10 +104,7 @@ def test_plan_script_end_to_end(tiny_data, tiny_ckpt, tmp_path, script_error):
     assert res["vocab"] == 16 and "pose oracle" in res["baselines"]
     assert res["baselines"]["pose oracle"]["fde"] <= res["fde"] + 1e-9      # the vocabulary's best FDE
     assert any(f.startswith("plan_viz_") for f in os.listdir(os.path.dirname(tiny_ckpt)))
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "plan.py"), "--ckpt", tiny_ckpt, "--data", tiny_data,
-                        "--vocab", "16", "--distance-sweep", "2"], capture_output=True, text=True, cwd=ROOT,
-                       env=dict(os.environ, OMP_NUM_THREADS="1"))
-    assert r.returncode == 0 and "mean |argmin s - 1|: learned" in r.stdout, r.stderr[-2000:]
+    assert r_sweep.returncode == 0 and "mean |argmin s - 1|: learned" in r_sweep.stdout, r_sweep.stderr[-2000:]
     for bad, msg in ((["--vocab", "100000"], "larger than the vocabulary"), (["--vocab", "0"], "positive integer"),
                      (["--batch", "0"], "--batch 0"),
                      (["--ckpt", str(tmp_path / "none.pt")], "does not exist")):
@@ -110,7 +112,7 @@ def test_plan_script_end_to_end(tiny_data, tiny_ckpt, tmp_path, script_error):
         assert msg in err, (bad, err)
 
 
-def test_a_sweep_plans_each_size_as_its_own_run(tiny_data, tiny_ckpt, tmp_path, script_error):
+def test_a_sweep_plans_each_size_as_its_own_run(tiny_data, tiny_ckpt, tmp_path, script_error, parallel):
     # One pass over sizes 16, 32 and 64 (the whole tiny vocabulary, so every size's candidates are
     # among them) against a run of size 32 alone. In calls of 16 candidates both pass the predictor
     # the same shapes (64 + 1 and 32 + 1 rows: calls of 16 and one of 1), so size 32's costs, and
@@ -118,12 +120,15 @@ def test_a_sweep_plans_each_size_as_its_own_run(tiny_data, tiny_ckpt, tmp_path, 
     flags = ["--ckpt", tiny_ckpt, "--data", tiny_data, "--scenes", "6", "--perfect-scenes", "2",
              "--plain-rollout", "--batch", "16", "--dtype", "fp32"]
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    r = subprocess.run([sys.executable, "plan.py", *flags, "--vocab", "16,32,64", "--json",
-                        str(tmp_path / "sweep{vocab}.json")], capture_output=True, text=True, cwd=ROOT, env=env)
-    assert r.returncode == 0, r.stderr[-3000:]
-    r = subprocess.run([sys.executable, "plan.py", *flags, "--vocab", "32", "--json", str(tmp_path / "alone.json"),
-                        "--costs", str(tmp_path / "costs.npz")], capture_output=True, text=True, cwd=ROOT, env=env)
-    assert r.returncode == 0, r.stderr[-3000:]
+
+    def plan(*more):
+        return subprocess.run([sys.executable, "plan.py", *flags, *more], capture_output=True, text=True, cwd=ROOT,
+                              env=env)
+    # the two runs side by side (one thread each)
+    for r in parallel(lambda: plan("--vocab", "16,32,64", "--json", str(tmp_path / "sweep{vocab}.json")),
+                      lambda: plan("--vocab", "32", "--json", str(tmp_path / "alone.json"),
+                                   "--costs", str(tmp_path / "costs.npz"))):
+        assert r.returncode == 0, r.stderr[-3000:]
     sweep = {n: json.load(open(tmp_path / f"sweep{n}.json")) for n in (16, 32, 64)}
     alone = json.load(open(tmp_path / "alone.json"))
     assert [sweep[n]["vocab"] for n in (16, 32, 64)] == [16, 32, 64]

@@ -281,7 +281,7 @@ def test_short_run_lowers_loss(tiny_data, tmp_path):
     assert os.path.exists(os.path.join(out, "r", "curves.png"))
 
 
-def test_warm_start_equals_init_chain_and_resumes(tiny_data, tmp_path, script_error):
+def test_warm_start_equals_init_chain_and_resumes(tiny_data, tmp_path, script_error, parallel):
     """--rollout's warm start (single-step phase, then a fresh optimizer and schedule) equals
     a single-step run followed by a separate --rollout --init run; and a run interrupted twice,
     exactly at the phase boundary and then inside the rollout phase, resumes to the same losses
@@ -290,9 +290,15 @@ def test_warm_start_equals_init_chain_and_resumes(tiny_data, tmp_path, script_er
     --batch-size 16`, its peak LR scaled to 1e-3 * sqrt(16/64) like that run's default."""
     out = str(tmp_path)
     both = ["--rollout", "--warm-steps", "3", "--max-steps", "4", "--warm-batch-size", "16"]
-    run_train(tiny_data, out, *both, "--name", "both")
-    run_train(tiny_data, out, *both, "--name", "cut", "--stop-at-step", "3")
-    run_train(tiny_data, out, *both, "--name", "cut", "--resume", "--stop-at-step", "5")
+    # three independent chains of runs side by side: the uninterrupted run, the interrupted one up
+    # to its second stop, and a single-step run with an --init run on top of it
+    parallel(lambda: run_train(tiny_data, out, *both, "--name", "both"),
+             lambda: (run_train(tiny_data, out, *both, "--name", "cut", "--stop-at-step", "3"),
+                      run_train(tiny_data, out, *both, "--name", "cut", "--resume", "--stop-at-step", "5")),
+             lambda: (run_train(tiny_data, out, "--max-steps", "3", "--batch-size", "16", "--warmup-steps", "100",
+                                "--name", "single"),
+                      run_train(tiny_data, out, "--rollout", "--max-steps", "4", "--lr", "3e-4", "--name", "chained",
+                                "--init", os.path.join(out, "single", "ckpt.pt"))))
     # a stopped run has not finished: no train.json (reproduce.sh resumes it instead of skipping it)
     assert not os.path.exists(os.path.join(out, "cut", "train.json"))
     run_train(tiny_data, out, *both, "--name", "cut", "--resume")
@@ -303,9 +309,6 @@ def test_warm_start_equals_init_chain_and_resumes(tiny_data, tmp_path, script_er
                                     "--warmup-steps", "2", *both, "--name", "cut", "--resume", "--mirror", "0.5")
     assert "warm_batch_size" in script_error("train.py", "--data", tiny_data, "--out", out, "--batch-size", "8",
                                              "--warmup-steps", "2", *both[:-1], "32", "--name", "cut", "--resume")
-    run_train(tiny_data, out, "--max-steps", "3", "--batch-size", "16", "--warmup-steps", "100", "--name", "single")
-    run_train(tiny_data, out, "--rollout", "--max-steps", "4", "--lr", "3e-4", "--name", "chained",
-              "--init", os.path.join(out, "single", "ckpt.pt"))
     a, b, c = history(out, "both"), history(out, "cut"), history(out, "chained")
     assert [x["phase"] for x in a["history"]] == ["warm"] * 3 + ["main"] * 4 and a["step"] == 7
     assert [x["loss"] for x in a["history"][3:]] == [x["loss"] for x in c["history"]]
@@ -314,29 +317,32 @@ def test_warm_start_equals_init_chain_and_resumes(tiny_data, tmp_path, script_er
         assert torch.equal(v, b["model"][k]) and torch.equal(v, c["model"][k]), k
 
 
-def test_two_processes_match_one(tiny_data, tmp_path):
+def test_two_processes_match_one(tiny_data, tmp_path, parallel):
     # --mirror 0.5: the flip draws are global too (each rank takes its slice of them), so the
     # mirrored samples, their second feature cache and the flipped actions are covered as well
     out = str(tmp_path)
     args = ["--max-steps", "3", "--eval-interval", "3", "--mirror", "0.5"]
-    run_train(tiny_data, out, *args, "--name", "one")
-    run_train(tiny_data, out, *args, "--name", "two", nproc=2)
+    parallel(lambda: run_train(tiny_data, out, *args, "--name", "one"),
+             lambda: run_train(tiny_data, out, *args, "--name", "two", nproc=2))
     a, b = history(out, "one")["model"], history(out, "two")["model"]
     for k, v in a.items():
         assert torch.allclose(v, b[k], atol=2e-5, rtol=1e-4), k
 
 
-def test_init_starts_from_another_runs_weights(tiny_data, tiny_ckpt, tmp_path, script_error):
+def test_init_starts_from_another_runs_weights(tiny_data, tiny_ckpt, tmp_path, script_error, parallel):
     # A run with --init and a vanishing LR ends where the other run (the session's tiny
     # checkpoint) ended; the same run without --init starts from fresh weights (different);
     # a mismatched model is refused. The --init run (the paper's rollout loss alone, --rank-weight 0)
     # also serves as the plain reference of the default's ranking term below (the same weights,
     # batches and SIGReg directions).
     out, a_ckpt = str(tmp_path), tiny_ckpt
-    run_train(tiny_data, out, "--max-steps", "2", "--rollout", "--name", "b", "--lr", "1e-12", "--init", a_ckpt,
-              "--rank-weight", "0")
-    run_train(tiny_data, out, "--max-steps", "2", "--rollout", "--warm-steps", "0", "--name", "c", "--lr", "1e-12",
-              "--rank-weight", "0")
+    # this test's three runs (b, c, and r for the ranking term below) are independent: side by side
+    parallel(lambda: run_train(tiny_data, out, "--max-steps", "2", "--rollout", "--name", "b", "--lr", "1e-12",
+                               "--init", a_ckpt, "--rank-weight", "0"),
+             lambda: run_train(tiny_data, out, "--max-steps", "2", "--rollout", "--warm-steps", "0", "--name", "c",
+                               "--lr", "1e-12", "--rank-weight", "0"),
+             lambda: run_train(tiny_data, out, "--max-steps", "3", "--rollout", "--name", "r", "--lr", "1e-12",
+                               "--init", a_ckpt, "--rank-negatives", "2", "--rank-every", "2"))
     a, b, c = torch.load(a_ckpt, weights_only=False)["model"], history(out, "b")["model"], history(out, "c")["model"]
     key = "predictor.out_proj.weight"
     # c is the seed-0 initialization the tiny checkpoint started from (2 steps at LR 1e-12 move
@@ -346,9 +352,7 @@ def test_init_starts_from_another_runs_weights(tiny_data, tiny_ckpt, tmp_path, s
     assert history(out, "b")["config"]["init"] == a_ckpt
     # --rollout's default ranking term (weight 0.3, the last horizon alone) with --rank-every 2, at
     # the same vanishing LR (so the weights stay b's): the term is on the main phase's steps 0 and
-    # 2 only; step 0's loss is b's plus 0.3 x the term, step 1's is b's
-    run_train(tiny_data, out, "--max-steps", "3", "--rollout", "--name", "r", "--lr", "1e-12", "--init", a_ckpt,
-              "--rank-negatives", "2", "--rank-every", "2")
+    # 2 only; step 0's loss is b's plus 0.3 x the term, step 1's is b's (run r)
     hb, hr = history(out, "b")["history"], history(out, "r")["history"]
     assert (history(out, "r")["config"]["rank_weight"], history(out, "r")["config"]["rank_final"]) == (0.3, True)
     assert ["rank" in x for x in hr] == [True, False, True]
@@ -361,17 +365,22 @@ def test_init_starts_from_another_runs_weights(tiny_data, tiny_ckpt, tmp_path, s
                                                              "--out", out, "--name", "e")
 
 
-def test_init_on_other_data_keeps_the_init_action_statistics(tiny_ckpt, tmp_path, script_error):
+def test_init_on_other_data_keeps_the_init_action_statistics(tiny_ckpt, tmp_path, script_error, parallel):
     # Continuing on a larger dataset of the same world (README: 144 -> 288 maps): the weights
     # were trained on actions normalized by the init's statistics, so those travel with them,
     # even though the new data's own statistics differ; another image size is refused.
     out, a_ckpt = str(tmp_path), tiny_ckpt
     other, small = str(tmp_path / "other"), str(tmp_path / "small")
-    D.build_dataset(other, D.DataConfig.tiny(seed=1), workers=1, verbose=False)
-    cfg = D.DataConfig.tiny(seed=1)
-    cfg.camera.height, cfg.camera.width = 32, 64
-    D.build_dataset(small, cfg, workers=1, verbose=False)
-    r = run_train(other, out, "--max-steps", "2", "--name", "b", "--init", a_ckpt)
+
+    def build_other_and_train():
+        D.build_dataset(other, D.DataConfig.tiny(seed=1), workers=1, verbose=False)
+        return run_train(other, out, "--max-steps", "2", "--name", "b", "--init", a_ckpt)
+    # the other image size's dataset (data.py's CLI, a subprocess) is built alongside
+    r, built = parallel(build_other_and_train,
+                        lambda: subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "--tiny", "--seed", "1",
+                                                "--height", "32", "--width", "64", "--workers", "1", "--out", small],
+                                               capture_output=True, text=True, cwd=ROOT))
+    assert built.returncode == 0, built.stderr[-2000:]
     assert "trained on other data" in r.stdout
     a, b = torch.load(a_ckpt, weights_only=False)["model"], history(out, "b")["model"]
     own = torch.from_numpy(D.Dataset(other, "train", load_frames=False).actions.reshape(-1, 3)).float().mean(0)
