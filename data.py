@@ -778,10 +778,14 @@ class World:
         # its rear axle, the others' their center).
         front = length / 2 + np.where(np.arange(n) == 0, REAR_AXLE_TO_CENTER, 0.0)
         front_l, length_l, lane_len, vlim_min = front.tolist(), length.tolist(), self._length, self._vlim_min
+        # The map's per-lane tables as Python lists too: the loop below reads them per vehicle.
+        lane_stop, lane_kind = m["lane_stop"].tolist(), m["lane_kind"].tolist()
+        first_succ = [int(c) for c in succ[:, 0]]   # each lane's first successor (-1: none)
         idm_root = 2 * math.sqrt(1.5 * 2.0)         # 2 sqrt(a b) of IDM, a = 1.5, b = 2.0 m/s^2
         for step in range(T + 1):
             t = t0 + step * dt
             lights = light_states(m, t)
+            lights_l = lights.tolist()
             # The per-vehicle control below works on Python floats (this step's snapshot of the
             # state): a scalar op on a numpy element costs ~10x a float op, with the same bits.
             lane_l, nxt_l, s_l, v_l, v0_l = lane.tolist(), nxt.tolist(), s.tolist(), v.tolist(), v0.tolist()
@@ -815,13 +819,13 @@ class World:
             ahead = [[] for _ in range(n)]          # ahead[i]: gaps to what is right in front of i
             for i, j in zip(*np.nonzero(near)):
                 ahead[i].append((float(rel[i, j, 0]) - front_l[i] - 2.5, 0.0))
-            acc = np.zeros(n)
+            acc = [0.0] * n
             for i in range(n):
                 li, ni, si, vi, fi = lane_l[i], nxt_l[i], s_l[i], v_l[i], front_l[i]
                 gaps = []                           # (gap to rear bumper, leader speed)
                 off, route = -si, [li, ni]
                 if ni >= 0:
-                    route.append(int(succ[ni][0]))
+                    route.append(first_succ[ni])
                 for k, l in enumerate(route):
                     if l < 0:
                         break
@@ -838,11 +842,11 @@ class World:
                         break
                 gaps += ahead[i]
                 # Stop line: red (or yellow when we can stop comfortably) on our approach.
-                st = m["lane_stop"][li]
-                if st >= 0 and m["lane_kind"][li] == 0:
+                st = lane_stop[li]
+                if st >= 0 and lane_kind[li] == 0:
                     gap = lane_len[li] - 1.0 - fi - si
-                    if gap > -0.5 and ((lights[st] == RED and vi ** 2 / (2 * max(gap, 0.1)) < 6.0) or
-                                       (lights[st] == YELLOW and vi ** 2 / (2 * max(gap, 0.1)) < 3.0)):
+                    if gap > -0.5 and ((lights_l[st] == RED and vi ** 2 / (2 * max(gap, 0.1)) < 6.0) or
+                                       (lights_l[st] == YELLOW and vi ** 2 / (2 * max(gap, 0.1)) < 3.0)):
                         gaps.append((gap + 2.0, 0.0))
                 vd = v0_l[i]
                 a = 1.5 * (1 - (vi / vd) ** 4)
@@ -862,7 +866,7 @@ class World:
                         need = (vl[sel] ** 2 - vi ** 2) / (2 * np.maximum(ds[sel], 1.0))
                         a = min(a, need.min() if (vl[sel] < vi).any() else a)
                 acc[i] = min(max(a, -6.0), 1.5)     # clip to [-6, 1.5] m/s^2
-            v = np.maximum(v + acc * dt, 0.0)
+            v = np.maximum(v + np.array(acc) * dt, 0.0)
             s = s + v * dt
             # Lane transitions.
             for i in range(n_ag + 1):
