@@ -1278,7 +1278,7 @@ def build_vocab(futures, k, seed=0, iters=25):
     # can differ in its last bit (relative 1e-15); the draws below, and so the vocabulary, came out
     # the same on the default dataset (vocab.npy equal to the one-line version's).
     XT = np.ascontiguousarray(X.T)                                              # (24, S)
-    d2, sq = np.empty(len(X)), np.empty(len(X))
+    d2, new, sq = np.empty(len(X)), np.empty(len(X)), np.empty(len(X))          # (S,) each
 
     def sq_dist(c, out):                                                        # out = ||X - c||^2, (S,)
         np.subtract(XT[0], c[0], out=out)
@@ -1288,7 +1288,6 @@ def build_vocab(futures, k, seed=0, iters=25):
             np.square(sq, out=sq)
             out += sq
     sq_dist(C[0], d2)
-    new = np.empty(len(X))
     for j in range(1, k):
         total = d2.sum()
         p = d2 / total if total > 0 else np.full(len(X), 1 / len(X))
@@ -1308,7 +1307,8 @@ def build_vocab(futures, k, seed=0, iters=25):
             # -2 comes with the matmul instead of a pass of its own: the bits of the one-line expression.
             # 256 rows x 8192 anchors (16 MB) stay in the CPU's cache through the passes over them;
             # 4096-row chunks (268 MB) went to memory and back each pass: 2.5x slower, same bits.
-            D = np.matmul(X_2[a:a + 256], C.T, out=buf[:len(X_2[a:a + 256])])   # (chunk, k)
+            x = X_2[a:a + 256]                                                  # (chunk, 24)
+            D = np.matmul(x, C.T, out=buf[:len(x)])                             # (chunk, k)
             D += xx[a:a + 256, None]
             D += cc[None]
             assign[a:a + 256] = D.argmin(1)
