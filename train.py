@@ -551,8 +551,6 @@ if __name__ == "__main__":
         sys.exit(f"error: {args.rank_negatives - args.rank_hard} in-batch negatives (--rank-negatives minus "
                  f"--rank-hard) need a larger batch: they are other samples of each process's batch of "
                  f"{args.batch_size // world}; lower them, raise --batch-size, or turn the term off (--rank-weight 0)")
-    if args.batch_size % world:
-        sys.exit(f"error: --batch-size {args.batch_size} is not divisible by the {world} processes")
     # The rollout recipe on a CPU budget: WARM_STEPS single-step steps (exactly `python train.py
     # --batch-size B` with --warm-batch-size B, the default settings at B = 64), then a fresh
     # optimizer and LR schedule for the rollout phase (--max-steps, --lr, --batch-size). Measured:
@@ -568,8 +566,6 @@ if __name__ == "__main__":
     if args.warm_batch_size != DEFAULT_BATCH and not (args.rollout and args.warm_steps != 0 and not args.init):
         sys.exit("error: --warm-batch-size is the batch of --rollout's single-step warm start, which this run "
                  "does not have (no --rollout, --warm-steps 0 or --init): drop it, or set --batch-size instead")
-    if args.warm_batch_size < 1:
-        sys.exit(f"error: --warm-batch-size {args.warm_batch_size} must be >= 1")
     warm = 0 if (not args.rollout or args.init) else (DEFAULT_STEPS if args.warm_steps is None else args.warm_steps)
     cfg = dict(model=args.model, rollout=args.rollout, sigreg_weight=0.0 if args.no_sigreg else args.sigreg_weight,
                batch_size=args.batch_size,
@@ -585,9 +581,14 @@ if __name__ == "__main__":
     # single-step default's at B = 64 (no-op when warm_steps = 0).
     wb = args.warm_batch_size
     cfg_warm = dict(cfg, rollout=False, batch_size=wb, max_steps=warm, lr=peak_lr(wb), warmup_steps=100)
-    if warm and wb % world:
-        sys.exit(f"error: the warm-start phase's batch {wb} is not divisible by the {world} processes: "
-                 f"set --warm-batch-size to a multiple of {world}")
+    # every phase's batch splits evenly over the processes, and SIGReg compares each group's batch
+    # of samples with a Gaussian (sigreg.py): it needs at least 2 on every process, the rest 1
+    least = 2 if args.model in ("ad-e2e-jepa", "lewm") and cfg["sigreg_weight"] > 0 else 1
+    for flag, b in (("--batch-size", args.batch_size),) + ((("--warm-batch-size", wb),) if warm else ()):
+        if b % world or b // world < least:
+            need = f"at least {least}" + (f" per process, and a multiple of the {world} processes" if world > 1 else "")
+            sys.exit(f"error: {flag} {b} must be {need}" + (" (SIGReg's statistic needs 2 samples)" if least == 2
+                     else "") + f": pass {flag} {max(least * world, b - b % world)} or larger")
     # the default name says what differs from the default of its kind (-norank: --rollout with the
     # paper's loss alone, so that it lands beside the default's run instead of on it)
     norank = args.rollout and args.model == "ad-e2e-jepa" and args.rank_weight == 0

@@ -7,10 +7,12 @@ import pytest
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import data as D  # noqa: E402
+import forkrun  # noqa: E402
 
 
 @pytest.fixture(scope="session")
 def tiny_data(tmp_path_factory):
+    forkrun.start()          # the script runs' server imports torch while the tiny dataset builds
     root = str(tmp_path_factory.mktemp("data") / "tiny")
     D.build_dataset(root, D.DataConfig.tiny(), workers=2, verbose=False)
     return root
@@ -19,12 +21,9 @@ def tiny_data(tmp_path_factory):
 @pytest.fixture(scope="session")
 def tiny_ckpt(tiny_data, tmp_path_factory):
     """A world model trained for a few steps on the tiny dataset (via the real train.py)."""
-    import subprocess
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     out = str(tmp_path_factory.mktemp("runs"))
-    r = subprocess.run([sys.executable, os.path.join(root, "train.py"), "--data", tiny_data, "--out", out,
-                        "--name", "wm", "--max-steps", "4", "--eval-interval", "4", "--batch-size", "8"],
-                       capture_output=True, text=True, cwd=root, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    r = forkrun.run("train.py", "--data", tiny_data, "--out", out, "--name", "wm", "--max-steps", "4",
+                    "--eval-interval", "4", "--batch-size", "8")
     assert r.returncode == 0, r.stderr[-3000:]
     return os.path.join(out, "wm", "ckpt.pt")
 
@@ -33,8 +32,8 @@ def tiny_ckpt(tiny_data, tmp_path_factory):
 def script_error():
     """refused(script, *argv): run `python script *argv` inside this process and return the
     error it exits with (a string: the one line `sys.exit(msg)` prints to stderr). The bad-input
-    tests use it instead of a subprocess, which would pay ~2 s of interpreter and torch start per
-    case. A script that does not exit, or exits with 0, or dies of an uncaught exception (a
+    tests use it instead of a script run (forkrun.run), which would pay a process and ~1 s of
+    start per case. A script that does not exit, or exits with 0, or dies of an uncaught exception (a
     traceback instead of a message) fails the test. The global state a script sets (argv, torch's
     RNG and thread count) is restored."""
     import runpy
@@ -62,9 +61,9 @@ def script_error():
 def parallel():
     """parallel(f, g, ...): call the functions of no arguments at the same time, one thread each,
     and return their results in order (the first exception is raised again here). For the tests'
-    train.py and plan.py subprocesses, which each run on one thread (OMP_NUM_THREADS=1): the suite
-    is otherwise serial (its user time equals its wall time), so independent runs side by side use
-    the second core. An in-process script (script_error) does not go in them: it changes sys.argv
+    train.py and plan.py runs (forkrun.run), which each run on one thread: the suite is otherwise
+    serial (its user time equals its wall time), so independent runs side by side use the second
+    core. An in-process script (script_error) does not go in them: it changes sys.argv
     and the working directory, which every thread shares."""
     from concurrent.futures import ThreadPoolExecutor
 

@@ -2,15 +2,12 @@
 import hashlib
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 import data as D
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+import forkrun
 
 
 def test_action_pose_round_trip():
@@ -272,8 +269,7 @@ def test_bad_input(tmp_path, tiny_data):
 
 def test_tiny_cli_builds_and_loads(tmp_path, script_error):
     out = str(tmp_path / "cli")
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "--tiny", "--out", out, "--workers", "2"],
-                       capture_output=True, text=True, cwd=ROOT)
+    r = forkrun.run("data.py", "--tiny", "--out", out, "--workers", "2")
     assert r.returncode == 0, r.stderr
     ds = D.Dataset(out, "test")
     assert len(ds) > 0 and ds.frames.shape[1:] == (64, 128, 3)
@@ -281,8 +277,7 @@ def test_tiny_cli_builds_and_loads(tmp_path, script_error):
     assert "does not exist" in err and len(err.strip().splitlines()) == 1
     # --train-maps adds training maps and leaves the val/test maps as they were (runs compare).
     more = str(tmp_path / "cli3")
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "--tiny", "--out", more, "--train-maps", "3"],
-                       capture_output=True, text=True, cwd=ROOT)
+    r = forkrun.run("data.py", "--tiny", "--out", more, "--train-maps", "3")
     assert r.returncode == 0, r.stderr
     a, b = D.Dataset(out, "train", load_frames=False), D.Dataset(more, "train", load_frames=False)
     assert len(b.logs) == 3 * len(a.logs) // 2
@@ -290,8 +285,7 @@ def test_tiny_cli_builds_and_loads(tmp_path, script_error):
     assert "--train-maps 0" in script_error("data.py", "--tiny", "--out", more, "--train-maps", "0")
     # --train-logs-per-map trades logs for maps at a fixed size; its bad value is named.
     fewer = str(tmp_path / "cli4")
-    r = subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "--tiny", "--out", fewer, "--train-maps", "4",
-                        "--train-logs-per-map", "1"], capture_output=True, text=True, cwd=ROOT)
+    r = forkrun.run("data.py", "--tiny", "--out", fewer, "--train-maps", "4", "--train-logs-per-map", "1")
     assert r.returncode == 0, r.stderr
     c = D.Dataset(fewer, "train", load_frames=False)
     assert len(c.logs) == len(a.logs) and len({name.rsplit("_", 1)[0] for name in c.meta["logs"]["train"]}) == 4

@@ -2,17 +2,14 @@
 the script runs end to end and rejects bad input."""
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 import torch
 
 import data as D
+import forkrun
 import plan as P
 from model import ModelConfig, WorldModel
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 class OracleWM(torch.nn.Module):
@@ -90,9 +87,7 @@ def test_plan_script_end_to_end(tiny_data, tiny_ckpt, tmp_path, script_error, pa
     js = str(tmp_path / "r.json")
 
     def plan(*flags):
-        return subprocess.run([sys.executable, os.path.join(ROOT, "plan.py"), "--ckpt", tiny_ckpt, "--data", tiny_data,
-                               "--vocab", "16", *flags], capture_output=True, text=True, cwd=ROOT,
-                              env=dict(os.environ, OMP_NUM_THREADS="1"))
+        return forkrun.run("plan.py", "--ckpt", tiny_ckpt, "--data", tiny_data, "--vocab", "16", *flags)
     # the planning run and the distance sweep side by side (independent runs of one thread each)
     r, r_sweep = parallel(lambda: plan("--perfect-scenes", "2", "--viz", "1", "--json", js),
                           lambda: plan("--distance-sweep", "2"))
@@ -119,11 +114,8 @@ def test_a_sweep_plans_each_size_as_its_own_run(tiny_data, tiny_ckpt, tmp_path, 
     # so its picks, ranks, scores and reference rows, must be the separate run's bit for bit.
     flags = ["--ckpt", tiny_ckpt, "--data", tiny_data, "--scenes", "6", "--perfect-scenes", "2",
              "--plain-rollout", "--batch", "16", "--dtype", "fp32"]
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-
     def plan(*more):
-        return subprocess.run([sys.executable, "plan.py", *flags, *more], capture_output=True, text=True, cwd=ROOT,
-                              env=env)
+        return forkrun.run("plan.py", *flags, *more)
     # the two runs side by side (one thread each)
     for r in parallel(lambda: plan("--vocab", "16,32,64", "--json", str(tmp_path / "sweep{vocab}.json")),
                       lambda: plan("--vocab", "32", "--json", str(tmp_path / "alone.json"),

@@ -1,14 +1,11 @@
 """pretrain.py: the crop geometry, the LeJEPA loss, and an encoder that train.py really uses."""
 import os
-import subprocess
-import sys
 
 import torch
 
+import forkrun
 import pretrain as PT
 from sigreg import SIGReg
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def test_crop_views_geometry():
@@ -35,16 +32,14 @@ def test_lejepa_loss_terms():
 
 
 def test_pretrained_encoder_is_the_one_train_uses(tiny_data, tmp_path):
-    env = dict(os.environ, OMP_NUM_THREADS="1")
     enc_dir = str(tmp_path / "enc")
-    r = subprocess.run([sys.executable, "pretrain.py", "--data", tiny_data, "--out", enc_dir, "--steps", "3",
-                        "--batch-size", "8", "--log-interval", "1"], capture_output=True, text=True, cwd=ROOT, env=env)
+    r = forkrun.run("pretrain.py", "--data", tiny_data, "--out", enc_dir, "--steps", "3", "--batch-size", "8",
+                    "--log-interval", "1")
     assert r.returncode == 0, r.stderr[-2000:]
     losses = [float(l.split("loss ")[1].split()[0]) for l in r.stdout.splitlines() if l.startswith("step")]
     assert len(losses) == 3
-    r = subprocess.run([sys.executable, "train.py", "--data", tiny_data, "--out", str(tmp_path), "--name", "wm",
-                        "--max-steps", "2", "--eval-interval", "2", "--batch-size", "8",
-                        "--encoder", os.path.join(enc_dir, "encoder.pt")], capture_output=True, text=True, cwd=ROOT, env=env)
+    r = forkrun.run("train.py", "--data", tiny_data, "--out", str(tmp_path), "--name", "wm", "--max-steps", "2",
+                    "--eval-interval", "2", "--batch-size", "8", "--encoder", os.path.join(enc_dir, "encoder.pt"))
     assert r.returncode == 0, r.stderr[-2000:]
     enc = torch.load(os.path.join(enc_dir, "encoder.pt"), weights_only=False)["encoder"]
     sd = torch.load(os.path.join(tmp_path, "wm", "ckpt.pt"), weights_only=False)["model"]

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 import data as D
+import forkrun
 import train as TR
 from model import ModelConfig, WorldModel
 
@@ -183,15 +184,20 @@ def free_port():
         return s.getsockname()[1]
 
 
-def run_train(data, out, *extra, nproc=1):
-    cmd = ([sys.executable, "-m", "torch.distributed.run", f"--nproc_per_node={nproc}", "--master_addr=127.0.0.1",
-            f"--master_port={free_port()}"] if nproc > 1 else [sys.executable]) + [
-        os.path.join(ROOT, "train.py"), "--data", data, "--out", out, "--batch-size", "8",
-        "--log-interval", "5", "--eval-interval", "1000", "--warmup-steps", "2", *extra]
+def run_train(data, out, *extra, nproc=1, fresh=False):
+    """`python train.py` on the tiny data, forked from the tests' server (forkrun); with nproc > 1
+    under torchrun, or with fresh=True in a new interpreter (a subprocess), one thread each."""
+    args = ["--data", data, "--out", out, "--batch-size", "8", "--log-interval", "5", "--eval-interval", "1000",
+            "--warmup-steps", "2", *extra]
     # --eval-interval 1000: validate (and checkpoint) only at the phase ends and at
     # --stop-at-step; each validation costs ~1.5 s on one thread, and no test reads the others.
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
+    if nproc == 1 and not fresh:
+        r = forkrun.run("train.py", *args)
+    else:
+        cmd = ([sys.executable, "-m", "torch.distributed.run", f"--nproc_per_node={nproc}", "--master_addr=127.0.0.1",
+                f"--master_port={free_port()}"] if nproc > 1 else [sys.executable]) + [os.path.join(ROOT, "train.py"), *args]
+        r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=dict(os.environ, OMP_NUM_THREADS="1"),
+                           timeout=300)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     return r
 
@@ -272,13 +278,20 @@ def test_lazy_frames_decode_on_demand_and_hit_the_same_feature_cache(tiny_data, 
     assert "corrupt" in err and broken.frame_files[-1] in err and "--force" in err
 
 
-def test_short_run_lowers_loss(tiny_data, tmp_path):
-    out = str(tmp_path)
-    run_train(tiny_data, out, "--max-steps", "30", "--name", "r", "--lr", "3e-3")
-    h = history(out, "r")["history"]
+def test_short_run_lowers_loss(tiny_data, tmp_path, parallel):
+    # Alongside, the same run in a new interpreter: the tests' forked runs (forkrun) are what
+    # `python train.py` is, to the last bit of every loss and weight.
+    out, args = str(tmp_path), ["--max-steps", "30", "--lr", "3e-3"]
+    parallel(lambda: run_train(tiny_data, out, *args, "--name", "r"),
+             lambda: run_train(tiny_data, out, *args, "--name", "fresh", fresh=True))
+    a, b = history(out, "r"), history(out, "fresh")
+    h = a["history"]
     first, last = np.mean([x["pred"] for x in h[:5]]), np.mean([x["pred"] for x in h[-5:]])
     assert last < 0.7 * first, (first, last)
     assert os.path.exists(os.path.join(out, "r", "curves.png"))
+    assert [x["loss"] for x in h] == [x["loss"] for x in b["history"]]
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k
 
 
 def test_warm_start_equals_init_chain_and_resumes(tiny_data, tmp_path, script_error, parallel):
@@ -375,11 +388,10 @@ def test_init_on_other_data_keeps_the_init_action_statistics(tiny_ckpt, tmp_path
     def build_other_and_train():
         D.build_dataset(other, D.DataConfig.tiny(seed=1), workers=1, verbose=False)
         return run_train(other, out, "--max-steps", "2", "--name", "b", "--init", a_ckpt)
-    # the other image size's dataset (data.py's CLI, a subprocess) is built alongside
+    # the other image size's dataset (data.py's CLI) is built alongside
     r, built = parallel(build_other_and_train,
-                        lambda: subprocess.run([sys.executable, os.path.join(ROOT, "data.py"), "--tiny", "--seed", "1",
-                                                "--height", "32", "--width", "64", "--workers", "1", "--out", small],
-                                               capture_output=True, text=True, cwd=ROOT))
+                        lambda: forkrun.run("data.py", "--tiny", "--seed", "1", "--height", "32", "--width", "64",
+                                            "--workers", "1", "--out", small))
     assert built.returncode == 0, built.stderr[-2000:]
     assert "trained on other data" in r.stdout
     a, b = torch.load(a_ckpt, weights_only=False)["model"], history(out, "b")["model"]
@@ -421,6 +433,11 @@ def test_bad_flags(tiny_data, tmp_path, script_error):
     assert "--mirror 1.5" in script_error("train.py", "--mirror", "1.5", "--data", tiny_data)
     assert "need a larger batch" in script_error("train.py", "--rollout", "--rank-weight", "0.1", "--rank-negatives",
                                                  "8", "--batch-size", "8", "--data", tiny_data)
+    # SIGReg's statistic needs 2 samples per batch: a batch of 1 (either phase's) is refused before any step
+    assert "--batch-size 1 must be at least 2 (SIGReg's statistic needs 2 samples): pass --batch-size 2" in \
+        script_error("train.py", "--batch-size", "1", "--data", tiny_data, "--out", tmp_path)
+    assert "--warm-batch-size 1 must be at least 2" in script_error("train.py", "--rollout", "--warm-batch-size", "1",
+                                                                    "--data", tiny_data, "--out", tmp_path)
 
 
 def test_the_ranking_term_is_on_for_the_rollout_phase_of_ad_e2e_jepa_alone():

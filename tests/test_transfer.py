@@ -4,7 +4,6 @@ patch projector, and one tiny end-to-end run of the script. Run: python -m pytes
 import dataclasses
 import json
 import os
-import subprocess
 import sys
 
 import numpy as np
@@ -14,6 +13,7 @@ import torch
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 import data as D  # noqa: E402
+import forkrun  # noqa: E402
 import train as T_  # noqa: E402
 import transfer as TR  # noqa: E402
 from model import SIZES, ModelConfig, WorldModel  # noqa: E402
@@ -126,10 +126,8 @@ def test_rejects_bad_checkpoints(tiny_data, tmp_path):
 
 
 def test_script_end_to_end(setup, tmp_path):
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    cmd = [sys.executable, "transfer.py", "--projector", "random", "--ckpt", setup["path"], "--steps", "6",
-           "--batch-size", "8", "--seeds", "2", "--out", str(tmp_path)]
-    r = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    r = forkrun.run("transfer.py", "--projector", "random", "--ckpt", setup["path"], "--steps", "6", "--batch-size", "8",
+                    "--seeds", "2", "--out", str(tmp_path), timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "EPDMS" in r.stdout and "command-mean trajectory" in r.stdout
     res = json.load(open(tmp_path / "transfer.json"))
