@@ -349,7 +349,13 @@ def action_ranking(model, ds, feats, device, variant, n=64, seed=0):
     ctx = z[:, :K + 1].repeat_interleave(n, 0)                          # (n*n, K+1, h, w, d): window i, action j
     a = b["a"][:, :K + 1].repeat_interleave(n, 0).clone()                # (n*n, K+1, 3)
     a[:, -1] = b["a"][:, K].repeat(n, 1)                                 # swap in a_t of window j
-    pred = torch.cat([raw.predict(ctx[c:c + 1024], a[c:c + 1024])[:, -1] for c in range(0, n * n, 1024)])
+    # Window i's n rows differ only in the last frame's action, and the predictor is frame-causal:
+    # its first K frames are computed once per window (n_shared=K, groups of n rows) and only the
+    # last frame's output (last_only), as the planner does (model.py, plan_rollout). Calls of
+    # whole windows, ~1024 rows each.
+    rows = max(1, 1024 // n) * n
+    pred = torch.cat([raw.predict(ctx[c:c + rows], a[c:c + rows], n_shared=K, last_only=True,
+                                  groups=len(ctx[c:c + rows]) // n)[:, -1] for c in range(0, n * n, rows)])
     d = (pred.view(n, n, -1) - z[:, K + 1].reshape(n, 1, -1)).pow(2).sum(-1)   # (n, n) distances
     rank = (d < d.diagonal()[:, None]).sum(1)                            # how many beat the true action
     copy = F_.mse_loss(z[:, K], z[:, K + 1]).item()                      # "repeat the last frame" baseline

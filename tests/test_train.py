@@ -11,7 +11,7 @@ import torch
 import data as D
 import forkrun
 import train as TR
-from model import ModelConfig, WorldModel
+from model import SIZES, ModelConfig, WorldModel
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 K, F = TR.K, TR.F
@@ -453,3 +453,32 @@ def test_the_ranking_term_is_on_for_the_rollout_phase_of_ad_e2e_jepa_alone():
     assert term("--rollout", "--rank-horizon", "4") == term("--rollout", "--no-rank-final") == (TR.DEFAULT_RANK_WEIGHT, False)
     assert term("--rollout", "--rank-weight", "0.6", "--rank-every", "2") == (0.6, True)
     assert term("--model", "lewm", "--rollout", "--rank-weight", "0.3") == (0.3, True)
+
+
+def test_action_ranking_counts_like_a_loop_by_hand(tiny_data):
+    """The validation's action ranking runs each window's first K frames once for its n action
+    swaps (n_shared, groups, last_only) in calls of whole windows; a loop by hand, one full
+    predictor call per window, ranks the true action the same (float64: no near-ties). A random
+    predictor with AdaLN-"small" blocks (AdaLN-zero's would start as the identity and ignore the
+    context frames, which the shared computation is about)."""
+    torch.manual_seed(0)
+    m = WorldModel(ModelConfig(**{**SIZES["tiny"], "pred_depth": 2}, adaln_init="small")).eval()
+    ds = D.Dataset(tiny_data, "train")
+    feats = TR.encode_frames(m, ds.frames, "cpu").double()              # the frozen encoder in float32
+    m = m.double()
+    n = 40                                            # 1600 rows: calls of 1000 and 600 (25 and 15 windows)
+    got = TR.action_ranking(m, ds, feats, "cpu", "ad-e2e-jepa", n=n, seed=3)
+    b = TR.make_batch(ds, feats, np.random.default_rng(3).choice(len(ds), size=n, replace=False), K + 2, "cpu",
+                      "ad-e2e-jepa")
+    ranks = []
+    with torch.no_grad():
+        z = TR.latents(m, b["x"])                                       # (n, K+2, h, w, d)
+        for i in range(n):
+            a = b["a"][i].repeat(n, 1, 1)                               # (n, K+1, 3): window i's actions
+            a[:, K] = b["a"][:, K]                                      # row j: a_t of window j
+            pred = m.predict(z[i:i + 1, :K + 1].expand(n, -1, -1, -1, -1), a)[:, -1]
+            d = (pred - z[i, K + 1]).pow(2).flatten(1).sum(1)           # (n,) distances to the real z_{t+1}
+            ranks.append(int((d < d[i]).sum()))
+    ranks = np.array(ranks)
+    assert 0 < (ranks < 5).mean() < 1                                   # neither all nor none: the count is seen
+    assert np.isclose(got["act_hit1"], (ranks < 1).mean() * 100) and np.isclose(got["act_hit5"], (ranks < 5).mean() * 100)
