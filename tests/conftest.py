@@ -32,9 +32,9 @@ def tiny_ckpt(tiny_data, tmp_path_factory):
 def script_error():
     """refused(script, *argv): run `python script *argv` inside this process and return the
     error it exits with (a string: the one line `sys.exit(msg)` prints to stderr). The bad-input
-    tests use it instead of a script run (forkrun.run), which would pay a process and ~1 s of
-    start per case. A script that does not exit, or exits with 0, or dies of an uncaught exception (a
-    traceback instead of a message) fails the test. The global state a script sets (argv, torch's
+    tests use it instead of a script run (forkrun.run), which would pay a process per case. A
+    script that does not exit, or exits with 0, or dies of an uncaught exception (a traceback
+    instead of a message) fails the test. The global state a script sets (argv, torch's
     RNG and thread count) is restored."""
     import runpy
 

@@ -12,6 +12,10 @@ visible to a run: the modules come already imported, and the process is a fork, 
 
 Threads: the server starts with OMP_NUM_THREADS=1, so every run's torch, numpy and OpenMP use one
 thread, as the tests' subprocesses did (two runs side by side then share the two cores).
+
+tests/test_train.py's test_short_run_lowers_loss checks a forked run against the same run in a
+fresh interpreter: every loss and weight equal. Where there is no forkserver (Windows), run() is
+a plain subprocess.
 """
 import multiprocessing
 import os
@@ -31,7 +35,7 @@ def start():
     """Start the server (it imports PRELOAD in the background; the first run waits for it)."""
     global _ctx
     with _lock:
-        if _ctx is None:
+        if _ctx is None and "forkserver" in multiprocessing.get_all_start_methods():
             ctx = multiprocessing.get_context("forkserver")
             ctx.set_forkserver_preload(PRELOAD)
             # the server is spawned with this process's environment: one thread for its libraries
@@ -72,6 +76,9 @@ def _child(script, argv, env, out, err):
 def run(script, *argv, timeout=300):
     """`python script *argv` in ROOT: a subprocess.CompletedProcess with returncode, stdout, stderr."""
     env = dict(os.environ, OMP_NUM_THREADS="1")
+    if "forkserver" not in multiprocessing.get_all_start_methods():   # Windows: a plain subprocess
+        return subprocess.run([sys.executable, script, *map(str, argv)], capture_output=True, text=True, cwd=ROOT,
+                              env=env, timeout=timeout)
     with tempfile.TemporaryDirectory() as d:
         out, err = os.path.join(d, "stdout"), os.path.join(d, "stderr")
         p = start().Process(target=_child, args=(script, [str(a) for a in argv], env, out, err))
