@@ -353,9 +353,11 @@ def action_ranking(model, ds, feats, device, variant, n=64, seed=0):
     # its first K frames are computed once per window (n_shared=K, groups of n rows) and only the
     # last frame's output (last_only), as the planner does (model.py, plan_rollout). Calls of
     # whole windows, ~1024 rows each.
-    rows = max(1, 1024 // n) * n
-    pred = torch.cat([raw.predict(ctx[c:c + rows], a[c:c + rows], n_shared=K, last_only=True,
-                                  groups=len(ctx[c:c + rows]) // n)[:, -1] for c in range(0, n * n, rows)])
+    rows, pred = max(1, 1024 // n) * n, []
+    for c in range(0, n * n, rows):
+        zc, ac = ctx[c:c + rows], a[c:c + rows]                          # len(zc) // n whole windows
+        pred.append(raw.predict(zc, ac, n_shared=K, last_only=True, groups=len(zc) // n)[:, -1])
+    pred = torch.cat(pred)                                               # (n*n, h, w, d)
     d = (pred.view(n, n, -1) - z[:, K + 1].reshape(n, 1, -1)).pow(2).sum(-1)   # (n, n) distances
     rank = (d < d.diagonal()[:, None]).sum(1)                            # how many beat the true action
     copy = F_.mse_loss(z[:, K], z[:, K + 1]).item()                      # "repeat the last frame" baseline
