@@ -98,12 +98,14 @@ BATCH = 512
 
 
 @torch.no_grad()
-def plan_costs(model, frames, a_hist, cand_poses, batch=BATCH, plain=False):
+def plan_costs(model, frames, a_hist, cand_poses, batch=BATCH, plain=False, whiten=None):
     """Eq. 13 for every candidate of one scene.
     frames: (K+2, H, W, 3) uint8 -- the K+1 context frames then the goal frame I_{t+F}
     a_hist: (K, 3) logged actions a_{t-K..t-1}; cand_poses: (N, F, 3). Returns costs (N,).
     plain: roll out with model.rollout (no shared-frame cache, every frame's output), the planner
-    before plan_rollout existed: bit-identical to its numbers, ~1.4x slower."""
+    before plan_rollout existed: bit-identical to its numbers, ~1.4x slower.
+    whiten: None for Eq. 13, or A (D, D) from error_whitening: the cost is then || (zhat - z) A ||^2,
+    the Mahalanobis distance under the learned model's own error covariance (--cost mahalanobis)."""
     dev = model.action_mean.device
     x = torch.from_numpy(frames).to(dev).permute(0, 3, 1, 2)[None]         # (1, K+2, 3, H, W)
     z = model.embed(x)                                                      # (1, K+2, h, w, d)
@@ -113,8 +115,11 @@ def plan_costs(model, frames, a_hist, cand_poses, batch=BATCH, plain=False):
     costs = []
     for i in range(0, len(acts), batch):
         z_hat = (model.rollout if plain else model.plan_rollout)(z_ctx, a_ctx, acts[i:i + batch])  # (n, F, h, w, d)
-        diff = z_hat[:, -1] - z_goal                                         # zhat^i_{t+F} - z_{t+F}
-        costs.append(diff.flatten(1).pow(2).sum(1))                          # Eq. 13
+        diff = (z_hat[:, -1] - z_goal).flatten(1)                            # (n, D): zhat^i_{t+F} - z_{t+F}
+        if whiten is not None:                                               # in fp32 also under bf16 autocast
+            with torch.autocast(dev.type, enabled=False):
+                diff = diff.float() @ whiten.to(dev)                         # (n, D) whitened residuals
+        costs.append(diff.pow(2).sum(1))                                     # Eq. 13 (in whitened coordinates)
     return torch.cat(costs).float().cpu().numpy()
 
 
@@ -133,7 +138,65 @@ def perfect_costs(model, ds, i, cand_poses, batch=256):
     return (torch.cat(zs) - zg).flatten(1).float().pow(2).sum(1).cpu().numpy()
 
 
-def distance_sweep(model, ds, scenes, autocast, scales=np.linspace(0.5, 1.5, 11)):
+# --- The cost's metric: --cost mahalanobis (not in the paper) -----------------------------
+# Eq. 13 weighs every direction of the latent alike, as if the learned model's prediction of
+# z_{t+F} were off by isotropic noise. It is not. Rolled out under the logged actions of training
+# windows, the default model's 8-step error e = z_{t+F} - zhat_{t+F} (D = 2*4*32 = 256 numbers)
+# has a covariance Sigma whose eigenvalues run from 8.8 down to 0.02 (trace 185): most of its
+# error lies in a few directions, and along those, even the right candidate's prediction is far
+# from the goal. If e ~ N(0, Sigma), the candidate most likely to end at the goal minimizes
+#     C^i = (z_{t+F} - zhat^i_{t+F})^T Sigma^-1 (z_{t+F} - zhat^i_{t+F}),
+# the Mahalanobis distance: Eq. 13 in coordinates where the model's errors are white, and Eq. 13
+# itself when Sigma = sigma^2 I. Sigma is estimated from n windows and shrunk halfway to its
+# diagonal, Sigma_s = (1 - s) Sigma + s diag(Sigma), s = 1/2: the smallest eigenvalues of a sample
+# covariance are biased low, and Sigma^-1 would amplify exactly those directions (s was chosen on
+# the validation split, README Planning). It costs the model nothing to learn: one pass over n
+# training windows before planning.
+def whitening_from_errors(errors, shrink=0.5):
+    """errors (n, D) -> A (D, D), symmetric, with A A = Sigma_s^-1 (so ||e A||^2 = e Sigma_s^-1 e^T).
+    Sigma_s = (1 - shrink) * cov(errors) + shrink * diag(cov(errors)); shrink = 1 whitens each
+    coordinate alone, shrink = 0 uses the sample covariance as it is."""
+    if not 0.0 <= shrink <= 1.0:
+        raise ValueError(f"shrink={shrink}: the shrinkage toward the diagonal must lie in [0, 1]")
+    e = errors.double()
+    if e.dim() != 2 or len(e) < 2:
+        raise ValueError(f"need errors of shape (n >= 2, D), got {tuple(e.shape)}")
+    S = torch.cov(e.T)                                                    # (D, D)
+    S = (1 - shrink) * S + shrink * torch.diag(torch.diag(S))              # Sigma_s
+    lam, V = torch.linalg.eigh(S)                                         # Sigma_s = V diag(lam) V^T
+    if lam.min() <= 0:
+        raise ValueError(f"the error covariance is singular (smallest eigenvalue {lam.min().item():.3g}) with "
+                         f"{len(e)} windows for a {e.shape[1]}-number latent: use more windows (--cost-windows) "
+                         f"or more shrinkage")
+    return ((V * lam.rsqrt()) @ V.T).float()                              # Sigma_s^(-1/2)
+
+
+MAX_WHITEN_DIM = 4096   # a full covariance of the dense variants' 16,384-number latents would need 1 GB and far more windows
+
+
+@torch.no_grad()
+def error_whitening(model, ds, n=2048, shrink=0.5, batch=64):
+    """The learned model's F-step errors under logged actions on n evenly spaced windows of ds (the
+    training split), the way plan_costs rolls out, turned into the whitening A of whitening_from_errors."""
+    dev = model.action_mean.device
+    D_lat = int(np.prod(model.cfg.latent_grid)) * model.cfg.latent_dim
+    if D_lat > MAX_WHITEN_DIM:
+        raise ValueError(f"--cost mahalanobis: {model.cfg.variant}'s latent has {D_lat} numbers per frame, more than "
+                         f"{MAX_WHITEN_DIM} for which a full error covariance is estimated here; use --cost l2")
+    idx = evenly_spaced(np.arange(len(ds)), n)
+    errors = []
+    for c in range(0, len(idx), batch):
+        ii = idx[c:c + batch]
+        fr = ds.read_frames(ds.win[ii][:, list(range(K + 1)) + [K + F]].reshape(-1))   # (b*(K+2), H, W, 3)
+        x = torch.from_numpy(fr).to(dev).view(len(ii), K + 2, *fr.shape[1:]).permute(0, 1, 4, 2, 3)  # (b, K+2, 3, H, W)
+        z = model.embed(x)                                                # (b, K+2, h, w, d)
+        a = torch.from_numpy(ds.actions[ii]).float().to(dev)              # (b, K+F, 3): a_{t-K..t+F-1}
+        z_hat = model.rollout(z[:, :K + 1], a[:, :K], a[:, K:])            # (b, F, h, w, d), the logged future
+        errors.append((z[:, K + 1] - z_hat[:, -1]).flatten(1).cpu())      # (b, D): e = z_{t+F} - zhat_{t+F}
+    return whitening_from_errors(torch.cat(errors), shrink)
+
+
+def distance_sweep(model, ds, scenes, autocast, scales=np.linspace(0.5, 1.5, 11), whiten=None):
     """Does the model know how FAR a candidate goes? For each scene, the candidates are the
     ground-truth path with every position scaled by s (headings kept): s = 1 is the truth, s = 0.8
     stops 20 % short. Returns the learned and the perfect world model's costs, each normalized by
@@ -144,7 +207,7 @@ def distance_sweep(model, ds, scenes, autocast, scales=np.linspace(0.5, 1.5, 11)
         gt = ds.poses[i, K + 1:]                                              # (F, 3)
         cand = np.stack([np.concatenate([gt[:, :2] * s, gt[:, 2:]], 1) for s in scales])   # (S, F, 3)
         with autocast:
-            lc = plan_costs(model, scene_frames(ds, i), ds.actions[i, :K], cand)
+            lc = plan_costs(model, scene_frames(ds, i), ds.actions[i, :K], cand, whiten=whiten)
             pc = perfect_costs(model, ds, i, cand)
         learned.append(lc / lc.max()); perfect.append(pc / pc.max())
         best.append((scales[lc.argmin()], scales[pc.argmin()]))
@@ -262,6 +325,14 @@ def parse_args(argv=None):
                     help="plan with model.rollout instead of model.plan_rollout (no shared-frame cache, no "
                          "last-frame-only block): same costs up to float rounding, ~1.4x slower; reproduces "
                          "plan numbers made before plan_rollout existed bit for bit")
+    ap.add_argument("--cost", default="l2", choices=("l2", "mahalanobis"),
+                    help="l2 (default): Eq. 13, ||z_{t+F} - zhat_{t+F}||^2; mahalanobis (not in the paper): the same "
+                         "residual weighted by the inverse of the learned model's own F-step error covariance, "
+                         "estimated on --cost-windows training windows before planning (README Planning)")
+    ap.add_argument("--cost-windows", type=int, default=2048, metavar="N",
+                    help="training windows whose errors estimate the covariance of --cost mahalanobis")
+    ap.add_argument("--cost-shrink", type=float, default=0.5, metavar="S",
+                    help="--cost mahalanobis: shrink the covariance toward its diagonal by S in [0, 1]")
     ap.add_argument("--compile", action="store_true",
                     help="torch.compile the predictor (fuses its elementwise work; faster planning after a "
                          "one-off compile of its 8 graphs, minutes on 2 CPU cores, seconds with a warm cache; "
@@ -286,6 +357,9 @@ if __name__ == "__main__":
     args = parse_args()
     if args.batch < 1:
         sys.exit(f"error: --batch {args.batch}: the candidates per rollout call must be a positive integer")
+    if args.cost == "mahalanobis" and (args.cost_windows < 2 or not 0 <= args.cost_shrink <= 1):
+        sys.exit(f"error: --cost-windows {args.cost_windows} --cost-shrink {args.cost_shrink}: the covariance needs "
+                 f"at least 2 windows and a shrinkage in [0, 1] (defaults 2048 and 0.5)")
     device = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     try:
         sizes = vocab_sizes(args.vocab)
@@ -317,6 +391,17 @@ if __name__ == "__main__":
               f"{ckpt['data']} ({ckpt['data_hash']})")
     scenes = evenly_spaced(np.arange(len(ds)), args.scenes)
     variant = model.cfg.variant
+    whiten, cost_name = None, "l2"
+    if args.cost == "mahalanobis":   # before --compile and autocast: the errors are measured in fp32, eager
+        t0 = time.perf_counter()
+        try:
+            train_ds = D.Dataset(data_dir, "train", load_frames=False)
+            whiten = error_whitening(model, train_ds, args.cost_windows, args.cost_shrink).to(device)
+        except (D.DataError, ValueError) as e:
+            sys.exit(f"error: {e}")
+        cost_name = f"mahalanobis ({min(args.cost_windows, len(train_ds))} windows, shrink {args.cost_shrink})"
+        print(f"--cost {cost_name}: the learned model's {F}-step error covariance from that many training "
+              f"windows, shrunk toward its diagonal ({time.perf_counter() - t0:.0f} s)")
     if args.compile:
         # The predictor is called 8 times per scene on (B, K+1, h, w, d) windows, B = --batch and
         # the remainder of the N+1 candidates (at most two shapes: 257 at N = 256 with the default
@@ -337,7 +422,7 @@ if __name__ == "__main__":
                               enabled=args.dtype == "bf16")
     if args.distance_sweep > 0:
         far = [i for i in scenes if np.linalg.norm(ds.poses[i, -1, :2]) > 10.0]
-        r = distance_sweep(model, ds, evenly_spaced(far, args.distance_sweep), autocast)
+        r = distance_sweep(model, ds, evenly_spaced(far, args.distance_sweep), autocast, whiten=whiten)
         print(f"distance sweep, {r['scenes']} {args.split} scenes: costs of the true path scaled by s "
               f"(normalized by the max over s, mean over scenes)")
         print("s        " + " ".join(f"{s:5.2f}" for s in r["scales"]))
@@ -362,7 +447,7 @@ if __name__ == "__main__":
         cand = np.concatenate([vocab, ds.poses[i, K + 1:][None]])             # + ground truth (hit rate)
         t0 = time.perf_counter()
         with autocast:
-            costs = plan_costs(model, frames, ds.actions[i, :K], cand, args.batch, args.plain_rollout)
+            costs = plan_costs(model, frames, ds.actions[i, :K], cand, args.batch, args.plain_rollout, whiten)
         own = {n: costs[at[n]] for n in sizes}                                # (n,) each size's candidates' costs
         sel = {n: int(np.argmin(own[n])) for n in sizes}                      # Eq. 14 over each V_sampled
         if device.startswith("cuda"):
@@ -417,6 +502,7 @@ if __name__ == "__main__":
                   f"{len(ps)} scenes, {n} candidates): {results['cost_rank_corr']:.3f}")
 
         results.update(vocab=n, model=variant, ckpt=ckpt_path, split=args.split, device=device, dtype=args.dtype,
+                       cost=cost_name,
                        rollout="plain" if args.plain_rollout else "plan_rollout",
                        # per scene: the picked vocabulary index, the ground truth's rank, EPDMS and FDE
                        # (compare two runs scene by scene)
@@ -426,7 +512,7 @@ if __name__ == "__main__":
         if sweep:  # time_s is None: each scene planned all sizes at once (bench.py times each size)
             results["sweep"] = dict(sizes=sizes, candidates=len(vocab), time_s=float(np.median(times)) if times else None)
         table([(variant + (" + rollout" if ckpt["config"]["rollout"] else ""), results)] + list(base.items()),
-              f"zero-shot planning, {args.split} split, {n} candidates ({device})")
+              f"zero-shot planning, {args.split} split, {n} candidates, cost {cost_name} ({device})")
         path = (args.json.format(vocab=n) if args.json else
                 os.path.join(run_dir, f"plan_vocab{n}_{args.split}.json"))
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)

@@ -88,11 +88,18 @@ def test_plan_script_end_to_end(tiny_data, tiny_ckpt, tmp_path, script_error, pa
 
     def plan(*flags):
         return forkrun.run("plan.py", "--ckpt", tiny_ckpt, "--data", tiny_data, "--vocab", "16", *flags)
-    # the planning run and the distance sweep side by side (independent runs of one thread each)
-    r, r_sweep = parallel(lambda: plan("--perfect-scenes", "2", "--viz", "1", "--json", js),
-                          lambda: plan("--distance-sweep", "2"))
+    # the planning run, the distance sweep and a --cost mahalanobis run side by side (independent
+    # runs of one thread each)
+    js_m = str(tmp_path / "m.json")
+    r, r_sweep, r_m = parallel(lambda: plan("--perfect-scenes", "2", "--viz", "1", "--json", js),
+                               lambda: plan("--distance-sweep", "2"),
+                               lambda: plan("--cost", "mahalanobis", "--perfect-scenes", "0", "--json", js_m))
     assert r.returncode == 0, r.stderr[-3000:]
-    res = json.load(open(js))
+    assert r_m.returncode == 0, r_m.stderr[-3000:]
+    res, res_m = json.load(open(js)), json.load(open(js_m))
+    n_train = len(D.Dataset(tiny_data, "train", load_frames=False))
+    assert res["cost"] == "l2" and res_m["cost"] == f"mahalanobis ({n_train} windows, shrink 0.5)"
+    assert res_m["scenes"] == res["scenes"] and res_m["per_scene"]["gt_rank"] != res["per_scene"]["gt_rank"]
     for k in ("epdms", "epdms_dagger", "nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "fde", "dx", "dy",
               "dtheta_deg", "goal_dist", "hit1", "hit5", "time_s", "scenes", "vocab", "model", "ckpt", "baselines"):
         assert k in res, k
@@ -102,6 +109,8 @@ def test_plan_script_end_to_end(tiny_data, tiny_ckpt, tmp_path, script_error, pa
     assert r_sweep.returncode == 0 and "mean |argmin s - 1|: learned" in r_sweep.stdout, r_sweep.stderr[-2000:]
     for bad, msg in ((["--vocab", "100000"], "larger than the vocabulary"), (["--vocab", "0"], "positive integer"),
                      (["--batch", "0"], "--batch 0"),
+                     (["--cost", "mahalanobis", "--cost-windows", "1"], "at least 2 windows"),
+                     (["--cost", "mahalanobis", "--cost-shrink", "1.5"], "a shrinkage in [0, 1]"),
                      (["--ckpt", str(tmp_path / "none.pt")], "does not exist")):
         err = script_error("plan.py", "--ckpt", tiny_ckpt, "--data", tiny_data, *bad)
         assert msg in err, (bad, err)
@@ -173,3 +182,67 @@ def test_auto_dtype_is_bf16_only_where_the_hardware_multiplies_bf16(monkeypatch)
         monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda ok=ok: ok)
         assert P.resolve_dtype("auto", "cuda:0") == want
     assert P.resolve_dtype("auto", "mps") == "fp32"
+
+
+def test_whitening_from_errors_against_numpy():
+    # Sigma_s = (1 - s) cov + s diag(cov), computed independently with numpy; A must satisfy
+    # A Sigma_s A = I and ||e A||^2 = e Sigma_s^-1 e^T, and s = 1 must whiten each coordinate alone.
+    rng = np.random.default_rng(0)
+    L = rng.normal(size=(6, 6)) * [3.0, 1.0, 0.3, 0.1, 1.0, 2.0]
+    E = rng.normal(size=(400, 6)) @ L.T + 0.5                          # correlated, anisotropic, biased errors
+    cov = np.cov(E.T)
+    for s in (0.0, 0.5):
+        S = (1 - s) * cov + s * np.diag(np.diag(cov))
+        A = P.whitening_from_errors(torch.from_numpy(E), s).double().numpy()
+        assert np.allclose(A, A.T, atol=1e-5) and np.allclose(A @ S @ A, np.eye(6), atol=1e-4)
+        e = rng.normal(size=(5, 6))
+        assert np.allclose(((e @ A) ** 2).sum(1), np.einsum("ni,ij,nj->n", e, np.linalg.inv(S), e), rtol=1e-4)
+    A1 = P.whitening_from_errors(torch.from_numpy(E), 1.0).double().numpy()
+    assert np.allclose(A1, np.diag(1 / E.std(0, ddof=1)), rtol=1e-5, atol=1e-6)
+    for bad, msg in (((E, 1.5), "[0, 1]"), ((E[:1], 0.5), "n >= 2"), ((np.zeros((10, 3)), 0.0), "singular")):
+        try:
+            P.whitening_from_errors(torch.from_numpy(bad[0]), bad[1])
+        except ValueError as err:
+            assert msg in str(err), (msg, err)
+        else:
+            raise AssertionError(f"whitening_from_errors accepted {msg}")
+
+
+def test_mahalanobis_costs_and_error_whitening_by_hand(tiny_data):
+    # (1) plan_costs with a whitening A is the L2 cost of the residuals times A (A = I: Eq. 13 itself);
+    # (2) error_whitening's batched errors equal a window-by-window loop through the same calls.
+    torch.manual_seed(0)
+    m = WorldModel(ModelConfig(enc_dim=32, enc_depth=1, enc_heads=2, pred_dim=32, pred_depth=2, pred_heads=2,
+                               adaln_init="small")).eval()
+    ds = D.Dataset(tiny_data, "test")
+    cand = D.subsample_vocab(D.load_vocab(tiny_data), 8)
+    frames = ds.frames[ds.win[0, [0, 1, 2, 3, D.K + D.F]]]
+    Dz = int(np.prod(m.cfg.latent_grid)) * m.cfg.latent_dim
+    l2 = P.plan_costs(m, frames, ds.actions[0, :D.K], cand)
+    assert np.allclose(P.plan_costs(m, frames, ds.actions[0, :D.K], cand, whiten=torch.eye(Dz)), l2, rtol=1e-6)
+    w = torch.linspace(0.1, 3.0, Dz)
+    with torch.no_grad():
+        z = m.embed(torch.from_numpy(frames).permute(0, 3, 1, 2)[None])
+        zh = m.rollout(z[:, :D.K + 1], torch.from_numpy(ds.actions[0, :D.K]).float()[None],
+                       torch.from_numpy(P.candidate_actions(cand)).float())
+    want = ((zh[:, -1] - z[:, D.K + 1]).flatten(1) ** 2 * w ** 2).sum(1).numpy()
+    got = P.plan_costs(m, frames, ds.actions[0, :D.K], cand, whiten=torch.diag(w))
+    assert np.allclose(got, want, rtol=1e-4) and not np.allclose(got, l2, rtol=1e-2)
+    tr = D.Dataset(tiny_data, "train", load_frames=False)
+    n = 10
+    errors = []
+    with torch.no_grad():
+        for i in P.evenly_spaced(np.arange(len(tr)), n):
+            fr = tr.read_frames(tr.win[i, [0, 1, 2, 3, D.K + D.F]])
+            z = m.embed(torch.from_numpy(fr).permute(0, 3, 1, 2)[None])
+            a = torch.from_numpy(tr.actions[i]).float()[None]
+            errors.append((z[:, -1] - m.rollout(z[:, :D.K + 1], a[:, :D.K], a[:, D.K:])[:, -1]).flatten(1))
+    by_hand = P.whitening_from_errors(torch.cat(errors), 0.5)
+    assert torch.allclose(P.error_whitening(m, tr, n, 0.5, batch=3), by_hand, rtol=1e-3, atol=1e-3)
+    dense = WorldModel(ModelConfig(variant="jepa-wm")).eval()      # 16,384 numbers per latent frame
+    try:
+        P.error_whitening(dense, tr, n)
+    except ValueError as err:
+        assert "--cost l2" in str(err)
+    else:
+        raise AssertionError("error_whitening accepted a dense latent")
