@@ -93,13 +93,14 @@ def test_plan_script_end_to_end(tiny_data, tiny_ckpt, tmp_path, script_error, pa
     js_m = str(tmp_path / "m.json")
     r, r_sweep, r_m = parallel(lambda: plan("--perfect-scenes", "2", "--viz", "1", "--json", js),
                                lambda: plan("--distance-sweep", "2"),
-                               lambda: plan("--cost", "mahalanobis", "--perfect-scenes", "0", "--json", js_m))
+                               lambda: plan("--cost", "mahalanobis", "--cost-windows", "40", "--scenes", "10",
+                                            "--perfect-scenes", "0", "--json", js_m))
     assert r.returncode == 0, r.stderr[-3000:]
     assert r_m.returncode == 0, r_m.stderr[-3000:]
     res, res_m = json.load(open(js)), json.load(open(js_m))
-    n_train = len(D.Dataset(tiny_data, "train", load_frames=False))
-    assert res["cost"] == "l2" and res_m["cost"] == f"mahalanobis ({n_train} windows, shrink 0.5)"
-    assert res_m["scenes"] == res["scenes"] and res_m["per_scene"]["gt_rank"] != res["per_scene"]["gt_rank"]
+    assert res["cost"] == "l2" and res_m["cost"] == "mahalanobis (40 windows, shrink 0.5)"
+    rank = dict(zip(res["per_scene"]["scene"], res["per_scene"]["gt_rank"]))     # the l2 run's, by scene
+    assert [rank[i] for i in res_m["per_scene"]["scene"]] != res_m["per_scene"]["gt_rank"]
     for k in ("epdms", "epdms_dagger", "nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "fde", "dx", "dy",
               "dtheta_deg", "goal_dist", "hit1", "hit5", "time_s", "scenes", "vocab", "model", "ckpt", "baselines"):
         assert k in res, k
