@@ -87,9 +87,12 @@ def evenly_spaced(items, n):
     return items[np.unique(np.linspace(0, len(items) - 1, n).astype(int))]
 
 
+SCENE = list(range(K + 1)) + [K + F]   # a window's frames the planner sees: t-K..t, then the goal t+F
+
+
 def scene_frames(ds, i):
     """(K+2, H, W, 3): scene i's K+1 context frames, then its goal frame I_{t+F}."""
-    return ds.frames[ds.win[i, list(range(K + 1)) + [K + F]]]
+    return ds.frames[ds.win[i, SCENE]]
 
 
 # Candidates per rollout call: the 256 candidates and the ground truth (the hit rate's) in one call;
@@ -178,6 +181,9 @@ MAX_WHITEN_DIM = 4096   # a full covariance of the dense variants' 16,384-number
 def error_whitening(model, ds, n=2048, shrink=0.5, batch=64):
     """The learned model's F-step errors under logged actions on n evenly spaced windows of ds (the
     training split), the way plan_costs rolls out, turned into the whitening A of whitening_from_errors."""
+    if n < 2 or not 0 <= shrink <= 1:   # checked before the pass over the windows, not after it
+        raise ValueError(f"--cost-windows {n} --cost-shrink {shrink}: the covariance needs at least 2 windows and "
+                         f"a shrinkage in [0, 1] (defaults 2048 and 0.5)")
     dev = model.action_mean.device
     D_lat = int(np.prod(model.cfg.latent_grid)) * model.cfg.latent_dim
     if D_lat > MAX_WHITEN_DIM:
@@ -187,7 +193,7 @@ def error_whitening(model, ds, n=2048, shrink=0.5, batch=64):
     errors = []
     for c in range(0, len(idx), batch):
         ii = idx[c:c + batch]
-        fr = ds.read_frames(ds.win[ii][:, list(range(K + 1)) + [K + F]].reshape(-1))   # (b*(K+2), H, W, 3)
+        fr = ds.read_frames(ds.win[ii][:, SCENE].reshape(-1))             # (b*(K+2), H, W, 3)
         x = torch.from_numpy(fr).to(dev).view(len(ii), K + 2, *fr.shape[1:]).permute(0, 1, 4, 2, 3)  # (b, K+2, 3, H, W)
         z = model.embed(x)                                                # (b, K+2, h, w, d)
         a = torch.from_numpy(ds.actions[ii]).float().to(dev)              # (b, K+F, 3): a_{t-K..t+F-1}
@@ -357,9 +363,6 @@ if __name__ == "__main__":
     args = parse_args()
     if args.batch < 1:
         sys.exit(f"error: --batch {args.batch}: the candidates per rollout call must be a positive integer")
-    if args.cost == "mahalanobis" and (args.cost_windows < 2 or not 0 <= args.cost_shrink <= 1):
-        sys.exit(f"error: --cost-windows {args.cost_windows} --cost-shrink {args.cost_shrink}: the covariance needs "
-                 f"at least 2 windows and a shrinkage in [0, 1] (defaults 2048 and 0.5)")
     device = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     try:
         sizes = vocab_sizes(args.vocab)

@@ -110,8 +110,8 @@ def test_plan_script_end_to_end(tiny_data, tiny_ckpt, tmp_path, script_error, pa
     assert r_sweep.returncode == 0 and "mean |argmin s - 1|: learned" in r_sweep.stdout, r_sweep.stderr[-2000:]
     for bad, msg in ((["--vocab", "100000"], "larger than the vocabulary"), (["--vocab", "0"], "positive integer"),
                      (["--batch", "0"], "--batch 0"),
-                     (["--cost", "mahalanobis", "--cost-windows", "1"], "at least 2 windows"),
-                     (["--cost", "mahalanobis", "--cost-shrink", "1.5"], "a shrinkage in [0, 1]"),
+                     (["--vocab", "16", "--cost", "mahalanobis", "--cost-windows", "1"], "at least 2 windows"),
+                     (["--vocab", "16", "--cost", "mahalanobis", "--cost-shrink", "1.5"], "a shrinkage in [0, 1]"),
                      (["--ckpt", str(tmp_path / "none.pt")], "does not exist")):
         err = script_error("plan.py", "--ckpt", tiny_ckpt, "--data", tiny_data, *bad)
         assert msg in err, (bad, err)
