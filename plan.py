@@ -90,6 +90,15 @@ def evenly_spaced(items, n):
 SCENE = list(range(K + 1)) + [K + F]   # a window's frames the planner sees: t-K..t, then the goal t+F
 
 
+def model_label(variant, ckpt):
+    """The table's name of a checkpoint's model: "<variant> + rollout" once a --rollout run has
+    trained in its rollout phase. A checkpoint that run saved during its warm start (its last
+    logged step in phase "warm") is still the single-step model, and is named as one."""
+    history = ckpt.get("history") or [{}]
+    rolled = ckpt["config"]["rollout"] and history[-1].get("phase", "main") != "warm"
+    return variant + (" + rollout" if rolled else "")
+
+
 def scene_frames(ds, i):
     """(K+2, H, W, 3): scene i's K+1 context frames, then its goal frame I_{t+F}."""
     return ds.frames[ds.win[i, SCENE]]
@@ -514,7 +523,7 @@ if __name__ == "__main__":
                        baselines=base)
         if sweep:  # time_s is None: each scene planned all sizes at once (bench.py times each size)
             results["sweep"] = dict(sizes=sizes, candidates=len(vocab), time_s=float(np.median(times)) if times else None)
-        table([(variant + (" + rollout" if ckpt["config"]["rollout"] else ""), results)] + list(base.items()),
+        table([(model_label(variant, ckpt), results)] + list(base.items()),
               f"zero-shot planning, {args.split} split, {n} candidates, cost {cost_name} ({device})")
         path = (args.json.format(vocab=n) if args.json else
                 os.path.join(run_dir, f"plan_vocab{n}_{args.split}.json"))

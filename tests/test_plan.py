@@ -172,6 +172,16 @@ def test_rank_corr_and_distance_sweep(tiny_data):
     assert max(r["learned"]) <= 1.0 + 1e-6 and len(r["learned"]) == len(r["scales"])
 
 
+def test_model_label_names_a_warm_start_checkpoint_as_single_step():
+    # hand-built checkpoints: a --rollout run's checkpoint from its warm start is a single-step model
+    def ckpt(rollout, phases):
+        return {"config": {"rollout": rollout}, "history": [{"phase": p} for p in phases]}
+    assert P.model_label("ad-e2e-jepa", ckpt(True, ["warm", "warm"])) == "ad-e2e-jepa"
+    assert P.model_label("ad-e2e-jepa", ckpt(True, ["warm", "main"])) == "ad-e2e-jepa + rollout"
+    assert P.model_label("ad-e2e-jepa", ckpt(True, ["main"])) == "ad-e2e-jepa + rollout"      # --warm-steps 0 or --init
+    assert P.model_label("ad-e2e-jepa", ckpt(False, ["main"])) == "ad-e2e-jepa"
+
+
 def test_auto_dtype_is_bf16_only_where_the_hardware_multiplies_bf16(monkeypatch):
     # without AMX or AVX512-BF16, bf16 matmuls are emulated and slower than fp32 (README Planning)
     for caps, want in (({"amx_bf16": True, "avx512_bf16": False}, "bf16"), ({"avx512_bf16": True}, "bf16"),
