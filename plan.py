@@ -216,7 +216,9 @@ def distance_sweep(model, ds, scenes, autocast, scales=np.linspace(0.5, 1.5, 11)
     ground-truth path with every position scaled by s (headings kept): s = 1 is the truth, s = 0.8
     stops 20 % short. Returns the learned and the perfect world model's costs, each normalized by
     its maximum over s and averaged over scenes, and the argmin s per scene. A model whose learned
-    curve is flat where the perfect one has a sharp minimum at s = 1 cannot plan the distance."""
+    curve is flat where the perfect one has a sharp minimum at s = 1 cannot plan the distance.
+    Chance: a cost blind to the distance picks each s alike, mean |argmin s - 1| = mean_s |s - 1|
+    (3/11 = 0.27 for the default 0.5 ... 1.5); the perfect model scores 0."""
     learned, perfect, best = [], [], []
     for i in scenes:
         gt = ds.poses[i, K + 1:]                                              # (F, 3)
@@ -229,7 +231,7 @@ def distance_sweep(model, ds, scenes, autocast, scales=np.linspace(0.5, 1.5, 11)
     best = np.array(best)
     return dict(scales=scales.tolist(), learned=np.mean(learned, 0).tolist(), perfect=np.mean(perfect, 0).tolist(),
                 argmin_err_learned=float(np.abs(best[:, 0] - 1).mean()), argmin_err_perfect=float(np.abs(best[:, 1] - 1).mean()),
-                scenes=len(scenes))
+                argmin_err_chance=float(np.abs(scales - 1).mean()), scenes=len(scenes))
 
 
 def rank_corr(a, b):
@@ -440,7 +442,8 @@ if __name__ == "__main__":
         print("s        " + " ".join(f"{s:5.2f}" for s in r["scales"]))
         print("learned  " + " ".join(f"{c:5.2f}" for c in r["learned"]))
         print("perfect  " + " ".join(f"{c:5.2f}" for c in r["perfect"]))
-        print(f"mean |argmin s - 1|: learned {r['argmin_err_learned']:.2f}, perfect {r['argmin_err_perfect']:.2f}")
+        print(f"mean |argmin s - 1|: learned {r['argmin_err_learned']:.2f}, perfect {r['argmin_err_perfect']:.2f}, "
+              f"chance (a distance-blind cost) {r['argmin_err_chance']:.2f}")
         sys.exit(0)
     sweep = len(sizes) > 1
     print(f"planning with {variant} ({ckpt_path}) on {len(scenes)} {args.split} scenes, "

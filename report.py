@@ -43,7 +43,7 @@ MATCHED = ("lewm", "dino-wm", "jepa-wm", "ad-e2e-jepa")
 # defaults; tested equal), and what a config made before a key existed had (--rank-final came in
 # the twenty-fifth session: ranking at every horizon; before the term existed its weight was 0).
 RANK_DEFAULTS = dict(rank_weight=0.3, rank_final=True, rank_horizon=8, rank_every=1, rank_negatives=3, rank_hard=0,
-                     rank_temp=0.1)
+                     rank_hard_yaw=0.06, rank_temp=0.1)
 RANK_MISSING = dict(RANK_DEFAULTS, rank_weight=0.0, rank_final=False)
 
 

@@ -82,14 +82,20 @@ def rollout_loss(model, z, a, target, return_parts=False):
     return loss, terms
 
 
-def rank_negatives(fut, n_batch, n_hard=0, gen=None):
+RANK_HARD_YAW = 0.06   # the hard negatives' largest extra heading change per step, rad (--rank-hard-yaw)
+
+
+def rank_negatives(fut, n_batch, n_hard=0, gen=None, yaw=RANK_HARD_YAW):
     """The wrong futures the ranking term below compares against, (B, n_batch + n_hard, F, 3):
       - n_batch in-batch negatives: sample b takes the future actions of samples b+1..b+n_batch
         (mod B), realistic trajectories like the vocabulary's but mostly easy to tell apart;
       - n_hard perturbations of b's own future: every step's translation times s ~ U(0.6, 1.4)
         (the whole path scaled by s, headings kept: distance, what the learned costs miss most,
-        README Findings) and every step's heading change plus d ~ U(-0.06, 0.06) rad (a yaw
-        rate +-0.12 rad/s off the real one).
+        README Findings) and every step's heading change plus d ~ U(-yaw, yaw) rad (the default
+        0.06: a yaw rate +-0.12 rad/s off the real one; --rank-hard-yaw). Over F = 8 steps d turns
+        the final heading by up to 8 * 0.06 = 0.48 rad and moves the final pose sideways by metres,
+        so at the default most hard negatives differ in direction more than in distance;
+        yaw = 0 keeps the real path's shape exactly and varies the distance alone.
     fut: (B, F, 3) the real future actions a_t..a_{t+F-1}."""
     B, out = fut.shape[0], []
     if not 0 <= n_batch < B:
@@ -99,7 +105,7 @@ def rank_negatives(fut, n_batch, n_hard=0, gen=None):
         out.append(fut[nb])                                                # (B, n_batch, F, 3)
     if n_hard:
         s = 0.6 + 0.8 * torch.rand(B, n_hard, 1, 1, generator=gen, device=fut.device, dtype=fut.dtype)
-        d = 0.12 * torch.rand(B, n_hard, 1, 1, generator=gen, device=fut.device, dtype=fut.dtype) - 0.06
+        d = yaw * (2 * torch.rand(B, n_hard, 1, 1, generator=gen, device=fut.device, dtype=fut.dtype) - 1)
         out.append(torch.cat([fut[:, None, :, :2] * s, fut[:, None, :, 2:] + d], -1))   # (B, n_hard, F, 3)
     return torch.cat(out, 1)
 
@@ -201,7 +207,8 @@ def compute_loss(model, batch, cfg, sigreg, step_gen, with_rank=True):
         # The hard negatives' draws come from their own generator, seeded per step like SIGReg's.
         g = torch.Generator(device=step_gen.device).manual_seed(step_gen.initial_seed() + 1)
         n_hard = cfg.get("rank_hard", 0)
-        neg = rank_negatives(batch["a"][:, K:K + F], cfg["rank_negatives"] - n_hard, n_hard, g)
+        neg = rank_negatives(batch["a"][:, K:K + F], cfg["rank_negatives"] - n_hard, n_hard, g,
+                             yaw=cfg.get("rank_hard_yaw", RANK_HARD_YAW))
         rank, kept = ranking_loss(raw, z, batch["a"], target, parts["z_ar"], neg, cfg["rank_temp"],
                                   horizon=cfg.get("rank_horizon", F), final_only=cfg.get("rank_final", False))
         loss = loss + cfg["rank_weight"] * rank
@@ -477,6 +484,9 @@ def parse_args(argv=None):
     ap.add_argument("--rank-hard", type=int, default=0,
                     help="how many of the --rank-negatives are perturbations of the real future (distance, yaw "
                          "rate) instead of other samples' futures")
+    ap.add_argument("--rank-hard-yaw", type=float, default=RANK_HARD_YAW,
+                    help="the hard negatives' largest extra heading change per step, rad (default 0.06; 0: the "
+                         "real path scaled in length only, negatives that differ in distance alone)")
     ap.add_argument("--rank-temp", type=float, default=0.1,
                     help="--rank-weight's temperature, relative to the mean true-action error")
     ap.add_argument("--rank-horizon", type=int, default=F,
@@ -499,7 +509,8 @@ def parse_args(argv=None):
     # The ranking term's defaults (README Training, "How the default was chosen"): on for the
     # --rollout phase of ad-e2e-jepa, at the last horizon alone; off otherwise (the single-step
     # objective has no wrong futures to rank, and the baselines keep their papers' objectives).
-    tuned = [f for f in ("rank_negatives", "rank_hard", "rank_temp", "rank_horizon", "rank_every", "rank_final")
+    tuned = [f for f in ("rank_negatives", "rank_hard", "rank_hard_yaw", "rank_temp", "rank_horizon", "rank_every",
+                         "rank_final")
              if getattr(args, f) != ap.get_default(f)]
     if args.rank_weight is None:
         args.rank_weight = DEFAULT_RANK_WEIGHT if args.rollout and args.model == "ad-e2e-jepa" else 0.0
@@ -551,6 +562,12 @@ if __name__ == "__main__":
         sys.exit(f"error: --rank-negatives {args.rank_negatives} must be >= 1, --rank-hard {args.rank_hard} between 0 "
                  f"and it, --rank-temp {args.rank_temp} > 0, --rank-horizon {args.rank_horizon} in 1..{F} and "
                  f"--rank-every {args.rank_every} >= 1 (--rank-final ranks at k = {F}: drop --rank-horizon with it)")
+    if args.rank_hard_yaw < 0:
+        sys.exit(f"error: --rank-hard-yaw {args.rank_hard_yaw} is the hard negatives' largest heading offset per "
+                 f"step: give a value >= 0 (rad; 0 scales the path in length alone)")
+    if args.rank_hard_yaw != RANK_HARD_YAW and args.rank_hard == 0:
+        sys.exit("error: --rank-hard-yaw perturbs the hard negatives, and this run has none: add --rank-hard N "
+                 "(N of the --rank-negatives) or drop the flag")
     if not 0.0 <= args.mirror <= 1.0:
         sys.exit(f"error: --mirror {args.mirror} is the fraction of mirrored training samples: give 0..1")
     if args.batch_size is None:                 # a rollout sample costs ~8x a single-step one
@@ -583,8 +600,8 @@ if __name__ == "__main__":
                sigreg_directions=args.sigreg_directions, counterfactual=args.counterfactual,
                target_grad=args.target_grad, encoder=args.encoder, init=args.init, warm_steps=warm,
                rank_weight=args.rank_weight, rank_negatives=args.rank_negatives, rank_temp=args.rank_temp,
-               rank_hard=args.rank_hard, rank_horizon=args.rank_horizon, rank_every=args.rank_every,
-               rank_final=args.rank_final, mirror=args.mirror, warm_batch_size=args.warm_batch_size)
+               rank_hard=args.rank_hard, rank_hard_yaw=args.rank_hard_yaw, rank_horizon=args.rank_horizon,
+               rank_every=args.rank_every, rank_final=args.rank_final, mirror=args.mirror, warm_batch_size=args.warm_batch_size)
     # The warm-start phase's settings: `python train.py --batch-size B --max-steps warm`'s, the
     # single-step default's at B = 64 (no-op when warm_steps = 0).
     wb = args.warm_batch_size
@@ -675,8 +692,8 @@ if __name__ == "__main__":
         # key that checkpoints made before it existed lack (the ranking term, --mirror: off).
         same = dict.fromkeys(("model", "rollout", "sigreg_weight", "batch_size", "max_steps", "lr", "seed", "encoder",
                               "init", "warm_steps"))
-        same.update(rank_weight=0.0, rank_negatives=3, rank_hard=0, rank_temp=0.1, rank_horizon=F, rank_every=1,
-                    rank_final=False, mirror=0.0, warm_batch_size=DEFAULT_BATCH)
+        same.update(rank_weight=0.0, rank_negatives=3, rank_hard=0, rank_hard_yaw=RANK_HARD_YAW, rank_temp=0.1, rank_horizon=F,
+                    rank_every=1, rank_final=False, mirror=0.0, warm_batch_size=DEFAULT_BATCH)
         for k, old in same.items():
             if ckpt["config"].get(k, old) != cfg[k]:
                 hint = (" (--rank-weight 0: the paper's rollout loss alone, --rollout's default until the "

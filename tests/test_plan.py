@@ -170,6 +170,7 @@ def test_rank_corr_and_distance_sweep(tiny_data):
     assert r["scenes"] == len(far) > 0
     assert r["argmin_err_perfect"] == 0.0 and r["perfect"][r["scales"].index(1.0)] == 0.0
     assert max(r["learned"]) <= 1.0 + 1e-6 and len(r["learned"]) == len(r["scales"])
+    assert np.isclose(r["argmin_err_chance"], 3 / 11)   # 2 (0.1 + ... + 0.5) / 11 over the 11 scales
 
 
 def test_model_label_names_a_warm_start_checkpoint_as_single_step():

@@ -90,6 +90,6 @@ def test_the_rollout_rows_label_is_the_command_of_its_ranking_term():
     assert R.rank_flags(dict(R.RANK_DEFAULTS, rank_final=False, rank_horizon=4)) == " --rank-horizon 4"
     # each flag string is what train.py resolves back to the same settings
     for cfg in ({"rank_weight": 0.6, "rank_every": 2}, dict(R.RANK_DEFAULTS, rank_final=False, rank_horizon=4),
-                dict(R.RANK_DEFAULTS, rank_hard=2, rank_temp=0.05), {}):
+                dict(R.RANK_DEFAULTS, rank_hard=2, rank_temp=0.05), dict(R.RANK_DEFAULTS, rank_hard=3, rank_hard_yaw=0.0), {}):
         a = train.parse_args(["--rollout"] + R.rank_flags(cfg).split())
         assert all(getattr(a, k) == cfg.get(k, v) for k, v in R.RANK_MISSING.items()), cfg

@@ -153,7 +153,7 @@ def test_batch_and_rank_knobs_change_the_main_rows_only(tmp_path):
     # the rollout rows' RANK flags by default resolve to train.py --rollout's own settings
     rollout = train_calls["ad-e2e-jepa-rollout-s0"]
     given = rollout[rollout.index("--seed") + 2:rollout.index("--data")]
-    keys = ("rank_weight", "rank_final", "rank_horizon", "rank_every", "rank_negatives", "rank_hard", "rank_temp")
+    keys = ("rank_weight", "rank_final", "rank_horizon", "rank_every", "rank_negatives", "rank_hard", "rank_hard_yaw", "rank_temp")
     resolved = lambda argv: {k: getattr(train.parse_args(argv), k) for k in keys}
     assert given and resolved(["--rollout"] + given) == resolved(["--rollout"])
     assert (out / "knobs").read_text().endswith(f"RANK={' '.join(given)}\n")

@@ -155,6 +155,11 @@ def test_hard_negatives_scale_the_path_and_turn_the_heading():
     assert np.allclose(D.poses_from_actions(flat.numpy())[..., :2], want)
     got = D.poses_from_actions(neg.numpy())[..., 2] - D.poses_from_actions(fut.numpy())[:, None, :, 2]
     assert np.allclose(D.wrap_angle(got - d.cumsum(-1).numpy()), 0)
+    # yaw = 0 (--rank-hard-yaw 0): the real path scaled in length alone, every heading kept, so the
+    # poses are the real ones with their positions times s
+    neg0 = TR.rank_negatives(fut, 0, 4, torch.Generator().manual_seed(1), yaw=0.0)
+    assert torch.equal(neg0[..., :2], neg[..., :2]) and torch.equal(neg0[..., 2], fut[:, None, :, 2].expand(-1, 4, -1))
+    assert np.allclose(D.poses_from_actions(neg0.numpy())[..., :2], want)
 
 
 def test_ranking_loss_closed_forms():
@@ -430,6 +435,10 @@ def test_bad_flags(tiny_data, tmp_path, script_error):
                                                  "--rank-horizon", "4", "--data", tiny_data)
     assert "--rank-final tunes the ranking term, which is off: add --rollout" in script_error(
         "train.py", "--rank-final", "--data", tiny_data)
+    assert "this run has none: add --rank-hard N" in script_error("train.py", "--rollout", "--rank-hard-yaw", "0",
+                                                                  "--data", tiny_data)
+    assert "--rank-hard-yaw -0.1 is the hard negatives' largest heading offset per step: give a value >= 0" in script_error(
+        "train.py", "--rollout", "--rank-hard", "1", "--rank-hard-yaw", "-0.1", "--data", tiny_data)
     assert "--mirror 1.5" in script_error("train.py", "--mirror", "1.5", "--data", tiny_data)
     assert "need a larger batch" in script_error("train.py", "--rollout", "--rank-weight", "0.1", "--rank-negatives",
                                                  "8", "--batch-size", "8", "--data", tiny_data)
