@@ -105,7 +105,9 @@ def rank_negatives(fut, n_batch, n_hard=0, gen=None, yaw=RANK_HARD_YAW):
         out.append(fut[nb])                                                # (B, n_batch, F, 3)
     if n_hard:
         s = 0.6 + 0.8 * torch.rand(B, n_hard, 1, 1, generator=gen, device=fut.device, dtype=fut.dtype)
-        d = yaw * (2 * torch.rand(B, n_hard, 1, 1, generator=gen, device=fut.device, dtype=fut.dtype) - 1)
+        # 2 * yaw * r - yaw, not yaw * (2r - 1): at yaw = 0.06 the same float operations as the
+        # runs made before the flag existed (0.12 r - 0.06), so they reproduce bit for bit
+        d = 2 * yaw * torch.rand(B, n_hard, 1, 1, generator=gen, device=fut.device, dtype=fut.dtype) - yaw
         out.append(torch.cat([fut[:, None, :, :2] * s, fut[:, None, :, 2:] + d], -1))   # (B, n_hard, F, 3)
     return torch.cat(out, 1)
 

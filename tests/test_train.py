@@ -160,6 +160,13 @@ def test_hard_negatives_scale_the_path_and_turn_the_heading():
     neg0 = TR.rank_negatives(fut, 0, 4, torch.Generator().manual_seed(1), yaw=0.0)
     assert torch.equal(neg0[..., :2], neg[..., :2]) and torch.equal(neg0[..., 2], fut[:, None, :, 2].expand(-1, 4, -1))
     assert np.allclose(D.poses_from_actions(neg0.numpy())[..., :2], want)
+    # the default yaw draws d exactly as the runs made before --rank-hard-yaw existed did
+    f32 = fut.float()
+    g = torch.Generator().manual_seed(3)
+    s_old = 0.6 + 0.8 * torch.rand(6, 4, 1, 1, generator=g)
+    d_old = 0.12 * torch.rand(6, 4, 1, 1, generator=g) - 0.06
+    old = torch.cat([f32[:, None, :, :2] * s_old, f32[:, None, :, 2:] + d_old], -1)
+    assert torch.equal(TR.rank_negatives(f32, 0, 4, torch.Generator().manual_seed(3)), old)
 
 
 def test_ranking_loss_closed_forms():
