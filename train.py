@@ -603,7 +603,8 @@ if __name__ == "__main__":
                target_grad=args.target_grad, encoder=args.encoder, init=args.init, warm_steps=warm,
                rank_weight=args.rank_weight, rank_negatives=args.rank_negatives, rank_temp=args.rank_temp,
                rank_hard=args.rank_hard, rank_hard_yaw=args.rank_hard_yaw, rank_horizon=args.rank_horizon,
-               rank_every=args.rank_every, rank_final=args.rank_final, mirror=args.mirror, warm_batch_size=args.warm_batch_size)
+               rank_every=args.rank_every, rank_final=args.rank_final, mirror=args.mirror,
+               warm_batch_size=args.warm_batch_size)
     # The warm-start phase's settings: `python train.py --batch-size B --max-steps warm`'s, the
     # single-step default's at B = 64 (no-op when warm_steps = 0).
     wb = args.warm_batch_size
@@ -694,8 +695,8 @@ if __name__ == "__main__":
         # key that checkpoints made before it existed lack (the ranking term, --mirror: off).
         same = dict.fromkeys(("model", "rollout", "sigreg_weight", "batch_size", "max_steps", "lr", "seed", "encoder",
                               "init", "warm_steps"))
-        same.update(rank_weight=0.0, rank_negatives=3, rank_hard=0, rank_hard_yaw=RANK_HARD_YAW, rank_temp=0.1, rank_horizon=F,
-                    rank_every=1, rank_final=False, mirror=0.0, warm_batch_size=DEFAULT_BATCH)
+        same.update(rank_weight=0.0, rank_negatives=3, rank_hard=0, rank_hard_yaw=RANK_HARD_YAW, rank_temp=0.1,
+                    rank_horizon=F, rank_every=1, rank_final=False, mirror=0.0, warm_batch_size=DEFAULT_BATCH)
         for k, old in same.items():
             if ckpt["config"].get(k, old) != cfg[k]:
                 hint = (" (--rank-weight 0: the paper's rollout loss alone, --rollout's default until the "
