@@ -4,6 +4,7 @@ plan.py -- zero-shot goal-conditioned planning with a trained world model (Sec. 
   python plan.py --vocab 256                 # latest checkpoint under out/, test split
   python plan.py --ckpt out/ad-e2e-jepa-rollout/ckpt.pt --vocab 1024 --viz 4
   python plan.py --vocab 256,512,1024,2048,4096,8192 --scenes 50   # the candidate sweep, in one pass
+  python plan.py --ckpt out/s0/ckpt.pt,out/s1/ckpt.pt,out/s2/ckpt.pt  # an ensemble of three runs
 
 For every test scene, with no driving policy at all:
   1. encode the K+1 context frames and the goal frame I_{t+F} into latents z;
@@ -136,11 +137,12 @@ def plan_costs(model, frames, a_hist, cand_poses, batch=BATCH, plain=False, whit
 
 
 @torch.no_grad()
-def perfect_costs(model, ds, i, cand_poses, batch=256):
+def perfect_costs(model, ds, i, cand_poses, batch=256, views=None):
     """The same cost with the TRUE future: render the camera at each candidate's final pose at
-    time t+F (other agents and lights as logged), embed it, compare with the goal latent."""
+    time t+F (other agents and lights as logged), embed it, compare with the goal latent.
+    views: the (N, H, W, 3) rendered views, when already rendered (an ensemble renders them once)."""
     dev = model.action_mean.device
-    views = ds.render(i, cand_poses[:, -1], F)                               # (N, H, W, 3)
+    views = ds.render(i, cand_poses[:, -1], F) if views is None else views   # (N, H, W, 3)
     goal = ds.frames[ds.win[i, K + F]]
     zs = []
     for j in range(0, len(views), batch):
@@ -240,6 +242,30 @@ def rank_corr(a, b):
     return float(np.corrcoef(ra, rb)[0, 1])
 
 
+# --- An ensemble of world models: --ckpt A,B,C (not in the paper) -------------------------
+# Two training runs of the same recipe (seeds 0, 1, 2) pick the same candidate in only about a
+# fifth of the test scenes, although each plans about as well as the others: much of a learned
+# model's error is the variance of its training run, not a bias of the recipe (README Planning,
+# "Where the remaining error lies"). Planning with several runs at once averages that variance
+# out. Their costs have different scales (each model's latent space is its own, and so is each
+# one's --cost mahalanobis covariance), so each is standardized over the scene's N candidates
+# before they are summed:
+#     C^i = sum_m (C_m^i - mean_j C_m^j) / std_j C_m^j,     j = 1..N,
+# the ground truth's cost (the hit rate's) standardized alike. It costs M times the planning
+# (and the training) of one model.
+def ensemble_costs(costs):
+    """(M, N+1) costs of one scene's N candidates and the ground truth (last) under M models ->
+    (N+1,) combined costs. One model's costs are returned as they are, so a single checkpoint
+    plans exactly as without this function. A model that gives every candidate the same cost
+    (std 0) tells the candidates nothing apart and adds 0."""
+    costs = np.asarray(costs)
+    if len(costs) == 1:
+        return costs[0]
+    c = costs.astype(np.float64)
+    mu, sd = c[:, :-1].mean(1, keepdims=True), c[:, :-1].std(1, keepdims=True)   # (M, 1) over the N candidates
+    return np.divide(c - mu, sd, out=np.zeros_like(c), where=sd > 0).sum(0)      # (N+1,)
+
+
 def table(rows, title):
     """Print rows in the layout of the paper's Table 1 and Table 4."""
     print(f"\n{title}")
@@ -310,7 +336,10 @@ def viz(ds, i, cand, costs, pick, path):
 
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description="Zero-shot goal-conditioned planning over the trajectory vocabulary.")
-    ap.add_argument("--ckpt", default=None, help="checkpoint (default: the most recent out/*/ckpt.pt)")
+    ap.add_argument("--ckpt", default=None,
+                    help="checkpoint (default: the most recent out/*/ckpt.pt), or an ensemble: a comma-separated "
+                         "list A,B,C of checkpoints planning together with the sum of their standardized costs "
+                         "(not in the paper; README Planning)")
     ap.add_argument("--data", default=None, help="dataset folder (default: the one the checkpoint was trained on)")
     ap.add_argument("--vocab", default="256",
                     help="number of candidates N (256 .. 8192), or a sweep: a comma-separated list (256,512,...,8192) "
@@ -330,7 +359,9 @@ def parse_args(argv=None):
     ap.add_argument("--seed", type=int, default=0, help="seed of the random-candidate baseline")
     ap.add_argument("--costs", default=None, metavar="PATH",
                     help="also write every scene's costs to PATH (.npz: scene (S,), anchor (U,) the candidates' "
-                         "indices in the vocabulary, costs (S, U+1) with the ground truth's last)")
+                         "indices in the vocabulary, costs (S, U+1) with the ground truth's last; an ensemble "
+                         "adds model_costs (M, S, U+1), each checkpoint's own, and its costs are their "
+                         "combination over the U candidates)")
     ap.add_argument("--distance-sweep", type=int, default=0, metavar="N",
                     help="diagnostic only: on N scenes (of those with goals > 10 m), learned vs perfect cost of the "
                          "ground-truth path scaled by 0.5..1.5 (does the model know how far a candidate goes?)")
@@ -377,8 +408,12 @@ if __name__ == "__main__":
     device = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     try:
         sizes = vocab_sizes(args.vocab)
-        ckpt_path = args.ckpt or find_latest_ckpt()
-        model, ckpt = load_model(ckpt_path, device)
+        ckpt_paths = args.ckpt.split(",") if args.ckpt else [find_latest_ckpt()]
+        if len(set(ckpt_paths)) != len(ckpt_paths):
+            raise ValueError(f"--ckpt {args.ckpt}: a checkpoint is listed twice; an ensemble lists each once")
+        loaded = [load_model(p, device) for p in ckpt_paths]                  # [(model, ckpt)], one per run
+        models = [m for m, _ in loaded]
+        model, ckpt = loaded[0]                     # the first names the default dataset and run folder
         data_dir = args.data or ckpt["data"]
         ds = D.Dataset(data_dir, args.split)
         full = D.load_vocab(data_dir)                                         # (V, F, 3), sorted by angle
@@ -390,6 +425,8 @@ if __name__ == "__main__":
                  f"(e.g. --json out/sweep/plan_vocab{{vocab}}.json), which becomes each size")
     if len(sizes) > 1 and args.distance_sweep > 0:
         sys.exit("error: --distance-sweep plans the ground-truth path's scalings, not the vocabulary: give one --vocab")
+    if len(models) > 1 and args.distance_sweep > 0:
+        sys.exit("error: --distance-sweep diagnoses one world model: give one --ckpt")
     # A sweep plans every size's candidates in ONE rollout per scene: their union (sorted anchor
     # indices), of which size n picks among its own, vocab[at[n]]. For one size, vocab is exactly
     # its subsample and at[n] = 0..n-1: the plain single-size run.
@@ -397,20 +434,24 @@ if __name__ == "__main__":
     vocab = full[union]                                                      # (U, F, 3)
     at = {n: np.searchsorted(union, index[n]) for n in sizes}                # (n,) positions in vocab
     H, W = ds.frames.shape[1:3]
-    if (H, W) != (model.cfg.img_h, model.cfg.img_w):
-        sys.exit(f"error: {data_dir} has {H}x{W} frames but the checkpoint expects {model.cfg.img_h}x"
-                 f"{model.cfg.img_w}: use the dataset the model was trained on (--data)")
-    if ds.meta["settings_hash"] != ckpt["data_hash"]:
-        print(f"note: planning on {data_dir} ({ds.meta['settings_hash']}), the model was trained on "
-              f"{ckpt['data']} ({ckpt['data_hash']})")
+    for path, (m, ck) in zip(ckpt_paths, loaded):
+        if (H, W) != (m.cfg.img_h, m.cfg.img_w):
+            sys.exit(f"error: {data_dir} has {H}x{W} frames but the checkpoint {path} expects {m.cfg.img_h}x"
+                     f"{m.cfg.img_w}: use the dataset the model was trained on (--data)")
+        if ds.meta["settings_hash"] != ck["data_hash"]:
+            print(f"note: planning on {data_dir} ({ds.meta['settings_hash']}), the model {path} was trained on "
+                  f"{ck['data']} ({ck['data_hash']})")
     scenes = evenly_spaced(np.arange(len(ds)), args.scenes)
-    variant = model.cfg.variant
-    whiten, cost_name = None, "l2"
+    variant = ",".join(m.cfg.variant for m in models)
+    labels = [model_label(m.cfg.variant, ck) for m, ck in loaded]
+    label = labels[0] if len(models) == 1 else f"ensemble of {len(models)}: {' / '.join(sorted(set(labels)))}"
+    whitens, cost_name = [None] * len(models), "l2"
     if args.cost == "mahalanobis":   # before --compile and autocast: the errors are measured in fp32, eager
         t0 = time.perf_counter()
         try:
             train_ds = D.Dataset(data_dir, "train", load_frames=False)
-            whiten = error_whitening(model, train_ds, args.cost_windows, args.cost_shrink).to(device)
+            # each model's own error covariance (an ensemble's models err in their own directions)
+            whitens = [error_whitening(m, train_ds, args.cost_windows, args.cost_shrink).to(device) for m in models]
         except (D.DataError, ValueError) as e:
             sys.exit(f"error: {e}")
         cost_name = f"mahalanobis ({min(args.cost_windows, len(train_ds))} windows, shrink {args.cost_shrink})"
@@ -428,7 +469,8 @@ if __name__ == "__main__":
         # compiler fuses it. The first scene pays the compile (excluded from the median time:
         # the first two scenes are warm-up).
         torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 16)
-        model.predictor = torch.compile(model.predictor)
+        for m in models:
+            m.predictor = torch.compile(m.predictor)
     # bf16 matmuls: ~2.5x faster planning than fp32 on a CPU with AMX (Sapphire Rapids) and on GPUs,
     # but ~2.2x SLOWER on one without native bf16 (a Skylake Xeon), where auto picks fp32 (README Precision).
     args.dtype = resolve_dtype(args.dtype, device)
@@ -436,7 +478,7 @@ if __name__ == "__main__":
                               enabled=args.dtype == "bf16")
     if args.distance_sweep > 0:
         far = [i for i in scenes if np.linalg.norm(ds.poses[i, -1, :2]) > 10.0]
-        r = distance_sweep(model, ds, evenly_spaced(far, args.distance_sweep), autocast, whiten=whiten)
+        r = distance_sweep(model, ds, evenly_spaced(far, args.distance_sweep), autocast, whiten=whitens[0])
         print(f"distance sweep, {r['scenes']} {args.split} scenes: costs of the true path scaled by s "
               f"(normalized by the max over s, mean over scenes)")
         print("s        " + " ".join(f"{s:5.2f}" for s in r["scales"]))
@@ -446,25 +488,31 @@ if __name__ == "__main__":
               f"chance (a distance-blind cost) {r['argmin_err_chance']:.2f}")
         sys.exit(0)
     sweep = len(sizes) > 1
-    print(f"planning with {variant} ({ckpt_path}) on {len(scenes)} {args.split} scenes, "
+    print(f"planning with {label if len(models) > 1 else variant} ({','.join(ckpt_paths)}) on {len(scenes)} "
+          f"{args.split} scenes, "
           + (f"{len(vocab)} candidates" if not sweep else
              f"sizes {','.join(map(str, sizes))} ({len(vocab)} distinct candidates in one rollout per scene)")
           + f", {device}, {args.dtype}")
 
     # --- the world model plans ---------------------------------------------------------------
     picks, sels, ranks = ({n: {} for n in sizes} for _ in range(3))           # per size, per scene
-    times, all_costs = [], {}
+    times, all_costs = [], {}                        # all_costs[i]: (M, U+1), each model's costs
     built = {}                                       # ScoringScenes shared by every summarize()
-    run_dir = os.path.dirname(ckpt_path)
+    run_dir = os.path.dirname(ckpt_paths[0])
+    suffix = "" if len(models) == 1 else f"_ensemble{len(models)}"          # an ensemble's files beside the first's
+    # each size's candidates and the ground truth (last), as columns of a scene's (M, U+1) costs:
+    # an ensemble standardizes over each size's own candidates, so a sweep's size n plans as a run of n
+    cols = {n: np.append(at[n], len(vocab)) for n in sizes}
     viz_scenes = set(scenes[np.linspace(0, len(scenes) - 1, args.viz).astype(int)]) if args.viz else set()
     for n_done, i in enumerate(scenes):
         frames = scene_frames(ds, i)                                          # context + goal
         cand = np.concatenate([vocab, ds.poses[i, K + 1:][None]])             # + ground truth (hit rate)
         t0 = time.perf_counter()
         with autocast:
-            costs = plan_costs(model, frames, ds.actions[i, :K], cand, args.batch, args.plain_rollout, whiten)
-        own = {n: costs[at[n]] for n in sizes}                                # (n,) each size's candidates' costs
-        sel = {n: int(np.argmin(own[n])) for n in sizes}                      # Eq. 14 over each V_sampled
+            costs = np.stack([plan_costs(m, frames, ds.actions[i, :K], cand, args.batch, args.plain_rollout, w)
+                              for m, w in zip(models, whitens)])              # (M, U+1), M = 1 but for an ensemble
+        own = {n: ensemble_costs(costs[:, cols[n]]) for n in sizes}           # (n+1,) each size's candidates, then the truth
+        sel = {n: int(np.argmin(own[n][:-1])) for n in sizes}                 # Eq. 14 over each V_sampled
         if device.startswith("cuda"):
             torch.cuda.synchronize()
         if n_done >= 2:
@@ -472,10 +520,10 @@ if __name__ == "__main__":
         all_costs[i] = costs
         for n in sizes:
             picks[n][i], sels[n][i] = vocab[at[n][sel[n]]], sel[n]
-            ranks[n][i] = int((own[n] <= costs[-1]).sum())                    # Eq. 27: ties count against
+            ranks[n][i] = int((own[n][:-1] <= own[n][-1]).sum())              # Eq. 27: ties count against
             if i in viz_scenes:
-                name = f"plan_viz_{i}.png" if not sweep else f"plan_viz_{i}_vocab{n}.png"
-                viz(ds, i, vocab[at[n]], own[n], picks[n][i], os.path.join(run_dir, name))
+                name = f"plan_viz_{i}{suffix}.png" if not sweep else f"plan_viz_{i}_vocab{n}{suffix}.png"
+                viz(ds, i, vocab[at[n]], own[n][:-1], picks[n][i], os.path.join(run_dir, name))
         if (n_done + 1) % 100 == 0:
             print(f"  {n_done + 1}/{len(scenes)} scenes")
 
@@ -488,8 +536,10 @@ if __name__ == "__main__":
     ps = evenly_spaced(scenes, args.perfect_scenes) if args.perfect_scenes > 0 else []
     perfect = {}
     for i in ps:
+        cand = np.concatenate([vocab, ds.poses[i, K + 1:][None]])
+        views = ds.render(i, cand[:, -1], F)                                  # rendered once for every model
         with autocast:
-            perfect[i] = perfect_costs(model, ds, i, np.concatenate([vocab, ds.poses[i, K + 1:][None]]))
+            perfect[i] = np.stack([perfect_costs(m, ds, i, cand, views=views) for m in models])  # (M, U+1)
 
     gt_end = ds.poses[scenes, -1]
     for n in sizes:
@@ -504,10 +554,10 @@ if __name__ == "__main__":
         base["random candidate"] = summarize(ds, scenes, {i: V[rng.integers(len(V))] for i in scenes}, built=built)
         if len(ps):
             pp, pr, rho = {}, {}, []
-            for i in ps:
-                c = perfect[i][at[n]]
-                pp[i], pr[i] = V[int(np.argmin(c))], int((c <= perfect[i][-1]).sum())
-                rho.append(rank_corr(np.append(all_costs[i][at[n]], all_costs[i][-1]), np.append(c, perfect[i][-1])))
+            for i in ps:   # an ensemble's perfect row: its models' perfect costs, combined alike
+                c = ensemble_costs(perfect[i][:, cols[n]])                   # (n+1,)
+                pp[i], pr[i] = V[int(np.argmin(c[:-1]))], int((c[:-1] <= c[-1]).sum())
+                rho.append(rank_corr(ensemble_costs(all_costs[i][:, cols[n]]), c))
             base[f"perfect world model ({len(ps)} sc.)"] = summarize(ds, ps, pp, pr, built=built)
             base[f"learned model, same {len(ps)} sc."] = summarize(ds, ps, picks[n], ranks[n], built=built)
             # The diagnostic that says WHY a model plans as it does: does it order the candidates as
@@ -516,8 +566,8 @@ if __name__ == "__main__":
             print(f"rank correlation of the learned costs with the perfect world model's (Spearman, "
                   f"{len(ps)} scenes, {n} candidates): {results['cost_rank_corr']:.3f}")
 
-        results.update(vocab=n, model=variant, ckpt=ckpt_path, split=args.split, device=device, dtype=args.dtype,
-                       cost=cost_name,
+        results.update(vocab=n, model=variant, ckpt=",".join(ckpt_paths), ensemble=len(models), split=args.split,
+                       device=device, dtype=args.dtype, cost=cost_name,
                        rollout="plain" if args.plain_rollout else "plan_rollout",
                        # per scene: the picked vocabulary index, the ground truth's rank, EPDMS and FDE
                        # (compare two runs scene by scene)
@@ -526,10 +576,10 @@ if __name__ == "__main__":
                        baselines=base)
         if sweep:  # time_s is None: each scene planned all sizes at once (bench.py times each size)
             results["sweep"] = dict(sizes=sizes, candidates=len(vocab), time_s=float(np.median(times)) if times else None)
-        table([(model_label(variant, ckpt), results)] + list(base.items()),
+        table([(label, results)] + list(base.items()),
               f"zero-shot planning, {args.split} split, {n} candidates, cost {cost_name} ({device})")
         path = (args.json.format(vocab=n) if args.json else
-                os.path.join(run_dir, f"plan_vocab{n}_{args.split}.json"))
+                os.path.join(run_dir, f"plan_vocab{n}_{args.split}{suffix}.json"))
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
         tmp = path + ".tmp"
         with open(tmp, "w") as fh:
@@ -538,7 +588,10 @@ if __name__ == "__main__":
         print(f"\nwrote {path}")
     if args.costs:  # the raw material of every number above, for analyses of one's own
         tmp = args.costs + ".tmp.npz"
-        np.savez(tmp, scene=np.asarray(scenes), anchor=union, costs=np.stack([all_costs[i] for i in scenes]))
+        each = np.stack([all_costs[i] for i in scenes], 1)                   # (M, S, U+1)
+        extra = {} if len(models) == 1 else dict(model_costs=each, ckpts=np.asarray(ckpt_paths))
+        np.savez(tmp, scene=np.asarray(scenes), anchor=union,
+                 costs=np.stack([ensemble_costs(c) for c in each.transpose(1, 0, 2)]), **extra)
         os.replace(tmp, args.costs)
         print(f"wrote {args.costs}")
     if sweep:

@@ -157,6 +157,63 @@ def test_a_sweep_plans_each_size_as_its_own_run(tiny_data, tiny_ckpt, tmp_path, 
         assert msg in err, (bad, err)
 
 
+def test_ensemble_costs_by_hand():
+    # one model: its costs as they are (a single checkpoint plans as without ensembles)
+    c = np.array([[3.0, 1.0, 2.0, 1.5]], dtype=np.float32)
+    assert P.ensemble_costs(c) is not None and np.array_equal(P.ensemble_costs(c), c[0])
+    # two models: candidates 1, 2, 3 (and the truth last); model b is model a reversed, on another scale.
+    # a's z-scores over the 3 candidates (mean 2, std sqrt(2/3)) are (-1, 0, 1) * sqrt(3/2), b's the reverse:
+    # they cancel, and the truth gets (1.5 - 2) / sqrt(2/3) + (400 - 200) / (100 sqrt(2/3)) = 1.5 sqrt(3/2)
+    a, b = [1.0, 2.0, 3.0, 1.5], [300.0, 200.0, 100.0, 400.0]
+    assert np.allclose(P.ensemble_costs([a, b]), [0, 0, 0, 1.5 * np.sqrt(1.5)])
+    # each model's scale and offset drop out; a model with one cost for all candidates adds nothing
+    r = np.random.default_rng(0).normal(size=(3, 9))
+    assert np.allclose(P.ensemble_costs(r), P.ensemble_costs(r * [[1], [50], [1e-3]] + [[7], [-2], [0]]))
+    assert np.allclose(P.ensemble_costs(np.vstack([r, np.full(9, 4.0)])), P.ensemble_costs(r))
+
+
+def test_an_ensemble_plans_with_its_models_standardized_costs(tiny_data, tiny_ckpt, tmp_path, script_error,
+                                                             parallel):
+    # a second "run": the tiny model with its predictor's weights perturbed (a different world model
+    # of the same config, without paying a second training)
+    ck = torch.load(tiny_ckpt, map_location="cpu", weights_only=False)
+    g = torch.Generator().manual_seed(0)
+    for k, v in ck["model"].items():
+        if k.startswith("predictor.") and v.is_floating_point():
+            v += 0.05 * torch.randn(v.shape, generator=g)
+    other = str(tmp_path / "b" / "ckpt.pt")
+    os.makedirs(os.path.dirname(other))
+    torch.save(ck, other)
+    # with --cost mahalanobis: each model whitens with its own error covariance
+    flags = ["--data", tiny_data, "--scenes", "4", "--perfect-scenes", "2", "--vocab", "16", "--dtype", "fp32",
+             "--cost", "mahalanobis", "--cost-windows", "8"]
+
+    def plan(ckpt, name):
+        return forkrun.run("plan.py", "--ckpt", ckpt, *flags, "--json", str(tmp_path / f"{name}.json"),
+                           "--costs", str(tmp_path / f"{name}.npz"))
+    for r in parallel(lambda: plan(tiny_ckpt, "a"), lambda: plan(f"{tiny_ckpt},{other}", "ens")):
+        assert r.returncode == 0, r.stderr[-3000:]
+    a, ens = np.load(tmp_path / "a.npz"), np.load(tmp_path / "ens.npz")
+    res, res_a = json.load(open(tmp_path / "ens.json")), json.load(open(tmp_path / "a.json"))
+    each = ens["model_costs"]                                    # (2, S, 17): each model's own costs
+    assert each.shape == (2, 4, 17) and list(ens["ckpts"]) == [tiny_ckpt, other]
+    assert np.array_equal(each[0], a["costs"])                   # the first model's: its own run's
+    assert not np.allclose(each[1], each[0])                     # the second is another model
+    # the ensemble's costs: each model's standardized over the 16 candidates (numpy's mean and std), summed
+    z = sum((c - c[:, :-1].mean(1, keepdims=True)) / c[:, :-1].std(1, keepdims=True) for c in each.astype(float))
+    assert np.allclose(ens["costs"], z)
+    assert list(z[:, :-1].argmin(1)) == res["per_scene"]["pick"]
+    assert list((z[:, :-1] <= z[:, -1:]).sum(1)) == res["per_scene"]["gt_rank"]
+    assert res["ensemble"] == 2 and res_a["ensemble"] == 1 and res["ckpt"] == f"{tiny_ckpt},{other}"
+    assert res["baselines"]["constant velocity"] == res_a["baselines"]["constant velocity"]
+    assert "perfect world model (2 sc.)" in res["baselines"] and -1 <= res["cost_rank_corr"] <= 1
+    for bad, msg in ((["--ckpt", f"{tiny_ckpt},{tiny_ckpt}"], "listed twice"),
+                     (["--ckpt", f"{tiny_ckpt},{other}", "--distance-sweep", "2"], "give one --ckpt"),
+                     (["--ckpt", f"{tiny_ckpt},{tmp_path / 'none.pt'}"], "does not exist")):
+        err = script_error("plan.py", "--data", tiny_data, "--vocab", "16", *bad)
+        assert msg in err, (bad, err)
+
+
 def test_rank_corr_and_distance_sweep(tiny_data):
     a = np.array([3.0, 1.0, 2.0, 5.0])
     assert np.isclose(P.rank_corr(a, 10 * a + 1), 1.0) and np.isclose(P.rank_corr(a, -a), -1.0)
