@@ -488,7 +488,7 @@ if __name__ == "__main__":
               f"chance (a distance-blind cost) {r['argmin_err_chance']:.2f}")
         sys.exit(0)
     sweep = len(sizes) > 1
-    print(f"planning with {label if len(models) > 1 else variant} ({','.join(ckpt_paths)}) on {len(scenes)} "
+    print(f"planning with {label} ({','.join(ckpt_paths)}) on {len(scenes)} "
           f"{args.split} scenes, "
           + (f"{len(vocab)} candidates" if not sweep else
              f"sizes {','.join(map(str, sizes))} ({len(vocab)} distinct candidates in one rollout per scene)")
