@@ -217,17 +217,15 @@ def test_an_ensemble_plans_with_its_models_standardized_costs(tiny_data, tiny_ck
 def test_rank_corr_and_distance_sweep(tiny_data):
     a = np.array([3.0, 1.0, 2.0, 5.0])
     assert np.isclose(P.rank_corr(a, 10 * a + 1), 1.0) and np.isclose(P.rank_corr(a, -a), -1.0)
-    # the perfect world model's cost of the true path (s = 1) is 0: the render at the true final
-    # pose IS the goal frame, so its argmin is s = 1 in every scene. 0 up to float32 rounding: bit
-    # for bit on the Intel hosts, ~6e-14 of the largest cost on an AMD EPYC one, whose matmul
-    # kernels round the same image differently in another batch (the neighbouring scales: > 0.5)
+    # the perfect world model's cost of the true path (s = 1) is exactly 0: the render at the true
+    # final pose IS the goal frame, so its argmin is s = 1 in every scene
     torch.manual_seed(0)
     m = WorldModel(ModelConfig(enc_dim=32, enc_depth=1, enc_heads=2, pred_dim=32, pred_depth=1, pred_heads=2)).eval()
     ds = D.Dataset(tiny_data, "test")
     far = [i for i in range(len(ds)) if np.linalg.norm(ds.poses[i, -1, :2]) > 10.0][:3]
     r = P.distance_sweep(m, ds, far, torch.autocast("cpu", enabled=False))
     assert r["scenes"] == len(far) > 0
-    assert r["argmin_err_perfect"] == 0.0 and r["perfect"][r["scales"].index(1.0)] < 1e-9
+    assert r["argmin_err_perfect"] == 0.0 and r["perfect"][r["scales"].index(1.0)] == 0.0
     assert max(r["learned"]) <= 1.0 + 1e-6 and len(r["learned"]) == len(r["scales"])
     assert np.isclose(r["argmin_err_chance"], 3 / 11)   # 2 (0.1 + ... + 0.5) / 11 over the 11 scales
 
