@@ -143,17 +143,16 @@ def perfect_costs(model, ds, i, cand_poses, batch=256, views=None):
     views: the (N, H, W, 3) rendered views, when already rendered (an ensemble renders them once)."""
     dev = model.action_mean.device
     views = ds.render(i, cand_poses[:, -1], F) if views is None else views   # (N, H, W, 3)
-    goal = ds.frames[ds.win[i, K + F]]                                        # (H, W, 3)
-    # the goal frame is embedded in the same call as the last views: a matmul may round an image
-    # differently alone than in a batch (on some CPUs), and then a view that IS the goal frame
-    # (the true path's) would cost ~1e-14 instead of exactly 0
-    frames = np.concatenate([views, goal[None]])                              # (N+1, H, W, 3)
-    zs = []
-    for j in range(0, len(frames), batch):
-        x = torch.from_numpy(frames[j:j + batch]).to(dev).permute(0, 3, 1, 2)[:, None]
-        zs.append(model.embed(x)[:, 0])
-    z = torch.cat(zs)                                                         # (N+1, ...)
-    return (z[:-1] - z[-1:]).flatten(1).float().pow(2).sum(1).cpu().numpy()
+    goal = ds.frames[ds.win[i, K + F]][None]                                  # (1, H, W, 3)
+    # the goal frame is embedded in the same call as every chunk of views: a matmul may round an
+    # image differently in batches of different sizes (on some CPUs), and then a view that IS the
+    # goal frame (the true path's) would cost ~1e-14 instead of exactly 0
+    costs = []
+    for j in range(0, len(views), batch - 1):
+        frames = np.concatenate([goal, views[j:j + batch - 1]])               # (1+n, H, W, 3)
+        z = model.embed(torch.from_numpy(frames).to(dev).permute(0, 3, 1, 2)[:, None])[:, 0]
+        costs.append((z[1:] - z[:1]).flatten(1).float().pow(2).sum(1))       # (n,) ||z_view - z_goal||^2
+    return torch.cat(costs).cpu().numpy()
 
 
 # --- The cost's metric: --cost mahalanobis (not in the paper) -----------------------------
