@@ -21,7 +21,8 @@ shared and noisy: compare ratios measured together, not numbers from different r
   * a whole rollout-phase step: plain (--rank-weight 0), with the ranking term at every horizon
     and at the last alone (train.py --rollout's default), each alternated with the plain one.
   * peak memory (max RSS on CPU, max allocated on CUDA).
-  * --compile: the same planner with a torch.compile'd predictor (plan.py --compile), same run;
+  * --compile: the same planner with a torch.compile'd predictor (plan.py --compile), same run,
+    and the dense jepa-wm compiled at the first N: the speedup with both compiled;
     --profile: the eager rollout's self time per aten op (where the time goes);
     --against: this model.py against another version of it, calls alternated in one process.
 Timings do not depend on the weights, so untrained models are used.
@@ -79,7 +80,8 @@ def main():
     ap.add_argument("--dtype", default="auto", choices=("auto", "bf16", "fp32"),
                     help="planning precision, as plan.py (auto: bf16 where the hardware has it natively, else fp32)")
     ap.add_argument("--compile", action="store_true",
-                    help="also time ad-e2e-jepa with a torch.compile'd predictor (plan.py --compile), same run")
+                    help="also time ad-e2e-jepa (every N) and jepa-wm (the first N) with a torch.compile'd "
+                         "predictor (plan.py --compile), same run")
     ap.add_argument("--profile", action="store_true",
                     help="also print where an eager rollout's time goes (torch.profiler, ad-e2e-jepa, N = 256)")
     ap.add_argument("--against", metavar="MODEL_PY",
@@ -194,19 +196,40 @@ def main():
 
     # --- the same planner with a compiled predictor (plan.py --compile) ------------------------
     # As plan.py --compile does it: the first call compiles for its batch shape (chunks of 256).
+    # The dense jepa-wm is compiled too, at the first N: fusion removes elementwise memory traffic,
+    # which is most of the small model's time and less of the dense one's (its attention over 512
+    # tokens per window is compute), so "both compiled" is a speedup of its own, not the eager one.
+    # The two are also timed alternately (eager pair, then compiled pair) at the first N: the
+    # median paired ratio, which the host's drift over the minutes between the rows cancels from.
     if args.compile:
-        m = WorldModel(ModelConfig()).to(dev).eval()
-        m.predictor = torch.compile(m.predictor)
-        t0 = time.perf_counter()
-        planner(m, np.zeros((vocab[0], D.F, 3)))(); sync()
-        res["compile_s"] = time.perf_counter() - t0   # the one-off compile (+ one scene)
-        print(f"  compile of the predictor (first scene included): {res['compile_s']:.1f} s")
-        for n in vocab:
-            time_plan("ad-e2e-jepa (compiled)", m, n)
+        res["compile_s"], compiled = {}, {}
+        for variant in ("ad-e2e-jepa", "jepa-wm"):
+            if variant == "jepa-wm" and vocab[0] > args.dense_max:
+                continue
+            m = WorldModel(ModelConfig(variant=variant)).to(dev).eval()
+            m.predictor = torch.compile(m.predictor)
+            t0 = time.perf_counter()
+            planner(m, np.zeros((vocab[0], D.F, 3)))(); sync()
+            res["compile_s"][variant] = time.perf_counter() - t0   # the one-off compile (+ one scene)
+            print(f"  compile of {variant}'s predictor (first scene included): {res['compile_s'][variant]:.1f} s")
+            for n in (vocab if variant == "ad-e2e-jepa" else vocab[:1]):
+                time_plan(f"{variant} (compiled)", m, n)
+            compiled[variant] = m
+        if "jepa-wm" in compiled:
+            cand = np.cumsum(rng.normal(size=(vocab[0], D.F, 3)) * [2.0, 0.2, 0.05], axis=1)
+            eager = {v: WorldModel(ModelConfig(variant=v)).to(dev).eval() for v in compiled}
+            res["paired_speedup_vs_jepa_wm"] = {"vocab": vocab[0]}
+            for name, ms in (("eager", eager), ("compiled", compiled)):
+                t_a, t_d, ratio = alternate(planner(ms["ad-e2e-jepa"], cand), planner(ms["jepa-wm"], cand),
+                                            args.reps, sync)
+                res["paired_speedup_vs_jepa_wm"][name] = dict(ad_e2e_jepa_s=t_a, jepa_wm_s=t_d, speedup=ratio)
+                print(f"  {name}, both alternated {args.reps}x at N={vocab[0]}: ad-e2e-jepa {t_a:.3f} s/scene, "
+                      f"jepa-wm {t_d:.3f}; paired speedup {ratio:.1f}x")
     res["plan"] = plan_rows
     t_ad = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "ad-e2e-jepa"}
     t_dense = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "jepa-wm"}
     t_comp = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "ad-e2e-jepa (compiled)"}
+    t_dense_comp = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "jepa-wm (compiled)"}
     t_plain = {r["model"][:-len(" (plain rollout)")]: r["time_s"] for r in plan_rows if r["model"].endswith("(plain rollout)")}
     t_first = {r["model"]: r["time_s"] for r in plan_rows if r["vocab"] == vocab[0]}
     res["plan_rollout_speedup"] = {v: t_plain[v] / t_first[v] for v in t_plain}
@@ -214,6 +237,9 @@ def main():
         res["speedup_vs_jepa_wm_plain"] = t_plain["jepa-wm"] / t_plain["ad-e2e-jepa"]
     if t_comp:
         res["compile_speedup"] = {n: t_ad[n] / t_comp[n] for n in t_comp if n in t_ad}
+    if t_dense_comp:
+        res["compile_speedup_jepa_wm"] = {n: t_dense[n] / t_dense_comp[n] for n in t_dense_comp if n in t_dense}
+        res["speedup_vs_jepa_wm_compiled"] = {n: t_dense_comp[n] / t_comp[n] for n in t_dense_comp if n in t_comp}
     res["speedup_vs_jepa_wm"] = {n: t_dense[n] / t_ad[n] for n in t_dense if n in t_ad}
     ns = sorted(t_ad)
     res["time_growth_per_doubling"] = [t_ad[b] / t_ad[a] for a, b in zip(ns, ns[1:])]
@@ -304,6 +330,10 @@ def main():
     print(f"plan_rollout vs rollout at N={vocab[0]}: " + ", ".join(f"{v} {s:.2f}x" for v, s in res["plan_rollout_speedup"].items()))
     if t_comp:
         print(f"compiled vs eager: " + ", ".join(f"N={n}: {s:.2f}x" for n, s in res["compile_speedup"].items()))
+    if t_dense_comp:
+        print(f"jepa-wm compiled vs eager: " + ", ".join(f"N={n}: {s:.2f}x" for n, s in res["compile_speedup_jepa_wm"].items())
+              + "; speedup over jepa-wm, both compiled: "
+              + ", ".join(f"N={n}: {s:.1f}x" for n, s in res["speedup_vs_jepa_wm_compiled"].items()))
     print(f"time growth per doubling of N: " + ", ".join(f"{g:.2f}" for g in res["time_growth_per_doubling"]))
     print(f"peak memory {res['peak_memory_mb']:.0f} MB")
     with open(args.json + ".tmp", "w") as fh:

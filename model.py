@@ -733,7 +733,8 @@ class WorldModel(nn.Module):
         T = T or c.frames
         (h, w), d, P = c.latent_grid, c.latent_dim, c.pred_dim
         n, hidden, E = h * w, int(P * c.mlp_ratio), c.dino_action_emb
-        adaln = isinstance(self.predictor, AdaLNPredictor)
+        # torch.compile wraps the predictor in an OptimizedModule (plan.py / bench.py --compile): look inside
+        adaln = isinstance(getattr(self.predictor, "_orig_mod", self.predictor), AdaLNPredictor)
 
         def block(Lq, Lk, Lo, frames):  # Lq tokens give q, k, v; Lk keys in all; Lo tokens go on
             f = 2 * Lq * P * 3 * P + 2 * 2 * Lo * Lk * P + 2 * Lo * P * (P + 2 * hidden)  # qkv, QK^T + AV, proj + MLP

@@ -281,6 +281,11 @@ def test_predictor_flops_match_torch_counter():
         with sdpa_kernel(SDPBackend.MATH), FlopCounterMode(display=False) as counter:
             m.plan_rollout(zc, ac[:, :3], torch.randn(3, 6, 3))  # no_grad inside: folded
         assert counter.get_total_flops() == m.plan_rollout_flops(3, 6) + sum(fold(3, 4, max(0, 4 - j)) for j in range(1, 7))
+        # a torch.compile'd predictor (plan.py --compile) is the same model: the same count (nothing
+        # compiles until the wrapper is called, so this costs nothing)
+        eager_count = m.plan_rollout_flops(3, 6)
+        m.predictor = torch.compile(m.predictor)
+        assert m.plan_rollout_flops(3, 6) == eager_count, variant
 
 
 def test_rollout_windows_and_batched_equals_loop():
