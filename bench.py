@@ -14,6 +14,8 @@ shared and noisy: compare ratios measured together, not numbers from different r
     predictor width; the speedup at equal N is the paper's headline (~100x on an A100).
     Both with model.plan_rollout (plan.py's default) and, at the first N, model.rollout
     (plan.py --plain-rollout): what the shared-frame cache and the last-frame-only block save.
+    The two models are also timed alternately at the first N: the paired speedup, which the
+    host's drift between the rows cancels from.
   * achieved FLOP/s of the rollout (analytic FLOPs of the rollout that ran / time) and of a
     training step.
   * the ranking term's wrong futures (train.py --rank-weight): their rollout with and without the
@@ -137,10 +139,21 @@ def main():
         print(f"  plan {label:22s} N={n:5d}: {t:8.3f} s/scene  {flops / t / 1e9:7.1f} GFLOP/s "
               f"({100 * flops / t / 1e9 / peak_plan:4.1f} % of {args.dtype} matmul)")
 
+    def paired_speedup(name, ms):
+        """The two models (plan_rollout) timed alternately at the first N: the median paired ratio, which
+        the host's drift over the minutes between the rows above cancels from."""
+        cand = np.cumsum(rng.normal(size=(vocab[0], D.F, 3)) * [2.0, 0.2, 0.05], axis=1)
+        t_a, t_d, ratio = alternate(planner(ms["ad-e2e-jepa"], cand), planner(ms["jepa-wm"], cand), args.reps, sync)
+        res.setdefault("paired_speedup_vs_jepa_wm", {"vocab": vocab[0]})[name] = dict(
+            ad_e2e_jepa_s=t_a, jepa_wm_s=t_d, speedup=ratio)
+        print(f"  {name}, both alternated {args.reps}x at N={vocab[0]}: ad-e2e-jepa {t_a:.3f} s/scene, "
+              f"jepa-wm {t_d:.3f}; paired speedup {ratio:.1f}x")
+
     try:
         vocab = P.vocab_sizes(args.vocab)                # the same list plan.py --vocab takes
     except ValueError as e:
         raise SystemExit(f"error: {e}")
+    eager = {}
     for variant in ("ad-e2e-jepa", "jepa-wm"):
         m = WorldModel(ModelConfig(variant=variant)).to(dev).eval()
         for n in vocab:
@@ -149,6 +162,9 @@ def main():
             time_plan(variant, m, n)
         if variant != "jepa-wm" or vocab[0] <= args.dense_max:
             time_plan(f"{variant} (plain rollout)", m, vocab[0], plain=True)
+            eager[variant] = m
+    if "jepa-wm" in eager:
+        paired_speedup("eager", eager)
     # --- where the eager rollout's time goes: self time per aten op, the top ones --------------
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
@@ -199,8 +215,7 @@ def main():
     # The dense jepa-wm is compiled too, at the first N: fusion removes elementwise memory traffic,
     # which is most of the small model's time and less of the dense one's (its attention over 512
     # tokens per window is compute), so "both compiled" is a speedup of its own, not the eager one.
-    # The two are also timed alternately (eager pair, then compiled pair) at the first N: the
-    # median paired ratio, which the host's drift over the minutes between the rows cancels from.
+    # The compiled pair is also timed alternately at the first N, as the eager pair above.
     if args.compile:
         res["compile_s"], compiled = {}, {}
         for variant in ("ad-e2e-jepa", "jepa-wm"):
@@ -216,15 +231,7 @@ def main():
                 time_plan(f"{variant} (compiled)", m, n)
             compiled[variant] = m
         if "jepa-wm" in compiled:
-            cand = np.cumsum(rng.normal(size=(vocab[0], D.F, 3)) * [2.0, 0.2, 0.05], axis=1)
-            eager = {v: WorldModel(ModelConfig(variant=v)).to(dev).eval() for v in compiled}
-            res["paired_speedup_vs_jepa_wm"] = {"vocab": vocab[0]}
-            for name, ms in (("eager", eager), ("compiled", compiled)):
-                t_a, t_d, ratio = alternate(planner(ms["ad-e2e-jepa"], cand), planner(ms["jepa-wm"], cand),
-                                            args.reps, sync)
-                res["paired_speedup_vs_jepa_wm"][name] = dict(ad_e2e_jepa_s=t_a, jepa_wm_s=t_d, speedup=ratio)
-                print(f"  {name}, both alternated {args.reps}x at N={vocab[0]}: ad-e2e-jepa {t_a:.3f} s/scene, "
-                      f"jepa-wm {t_d:.3f}; paired speedup {ratio:.1f}x")
+            paired_speedup("compiled", compiled)
     res["plan"] = plan_rows
     t_ad = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "ad-e2e-jepa"}
     t_dense = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "jepa-wm"}
