@@ -212,9 +212,9 @@ def main():
 
     # --- the same planner with a compiled predictor (plan.py --compile) ------------------------
     # As plan.py --compile does it: the first call compiles for its batch shape (chunks of 256).
-    # The dense jepa-wm is compiled too, at the first N: fusion removes elementwise memory traffic,
-    # which is most of the small model's time and less of the dense one's (its attention over 512
-    # tokens per window is compute), so "both compiled" is a speedup of its own, not the eager one.
+    # The dense jepa-wm is compiled too, at the first N: what fusion saves depends on the model and
+    # the host (AMX, bf16: ours 1.4-1.5x, its rollout bound by elementwise memory traffic; AVX2, fp32:
+    # ours 1.00x, the dense one 1.44x; README Speed), so "both compiled" is a speedup of its own.
     # The compiled pair is also timed alternately at the first N, as the eager pair above.
     if args.compile:
         res["compile_s"], compiled = {}, {}
