@@ -5,6 +5,7 @@ bench.py -- how fast do we plan and train, and how close is that to the machine'
   python bench.py --dense-max 512       # largest vocabulary to time for the dense jepa-wm
   python bench.py --compile --profile   # + a compiled planner row and the eager op profile
   python bench.py --vocab 256 --dense-max 0 --against /tmp/model_old.py   # did my model.py change speed it up?
+  python bench.py --img 128x256 --vocab 32 --dense-max 32   # planning at a 16x32 patch grid (4x the toy's)
 
 Prints a table and writes bench.json. All figures come from this one run (the machine is
 shared and noisy: compare ratios measured together, not numbers from different runs).
@@ -26,7 +27,9 @@ shared and noisy: compare ratios measured together, not numbers from different r
   * --compile: the same planner with a torch.compile'd predictor (plan.py --compile), same run,
     and the dense jepa-wm compiled at the first N: the speedup with both compiled;
     --profile: the eager rollout's self time per aten op (where the time goes);
-    --against: this model.py against another version of it, calls alternated in one process.
+    --against: this model.py against another version of it, calls alternated in one process;
+    --img: the planning rows at another frame size (more patches: the dense model's attention
+    grows with their square, the compact model's tokens stay 16x fewer; the training rows keep the toy's).
 Timings do not depend on the weights, so untrained models are used.
 """
 import argparse
@@ -89,16 +92,28 @@ def main():
     ap.add_argument("--against", metavar="MODEL_PY",
                     help="also time planning with another version of model.py (e.g. git show HEAD~1:model.py > "
                          "/tmp/model_old.py), the same weights, calls alternated with this one's: the paired ratio")
+    ap.add_argument("--img", default="64x128", metavar="HxW",
+                    help="frame size of the planning rows (default the toy's 64x128, an 8x16 patch grid; "
+                         "128x256 gives 16x32: the speedup against the grid; the training rows keep 64x128)")
     ap.add_argument("--json", default="bench.json")
     args = ap.parse_args()
     if args.against and not os.path.isfile(args.against):
         raise SystemExit(f"error: --against {args.against}: no such file; write the other version first, "
                          f"e.g. git show HEAD~1:model.py > /tmp/model_old.py")
+    try:
+        img_h, img_w = (int(v) for v in args.img.lower().split("x"))
+        ModelConfig(img_h=img_h, img_w=img_w)                      # its own checks: divisible by the patch, ...
+    except ValueError as e:
+        raise SystemExit(f"error: --img {args.img}: {e if 'divisible' in str(e) else 'give it as HxW, e.g. 128x256'}")
+
+    def cfg(variant="ad-e2e-jepa"):                                # the planning rows' model config
+        return ModelConfig(variant=variant, img_h=img_h, img_w=img_w)
     dev = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     sync = torch.cuda.synchronize if dev.startswith("cuda") else (lambda: None)
     torch.manual_seed(0)
     args.dtype = P.resolve_dtype(args.dtype, dev)
-    res = {"device": dev, "threads": torch.get_num_threads(), "dtype": args.dtype, "native_bf16": P.native_bf16(dev)}
+    res = {"device": dev, "threads": torch.get_num_threads(), "dtype": args.dtype, "native_bf16": P.native_bf16(dev),
+           "img": [img_h, img_w], "grid": list(cfg().grid)}
 
     # --- the yardstick: dense matmul throughput --------------------------------------------
     for dt in (torch.float32, torch.bfloat16):
@@ -108,11 +123,11 @@ def main():
     peak = res["matmul_gflops_float32"]
     print(f"device {dev} ({res['threads']} threads): matmul fp32 {peak:.0f} GFLOP/s, "
           f"bf16 {res['matmul_gflops_bfloat16']:.0f} GFLOP/s ({'native' if res['native_bf16'] else 'emulated'}); "
-          f"planning in {args.dtype}")
+          f"planning in {args.dtype}, {img_h}x{img_w} frames (patch grid {res['grid'][0]}x{res['grid'][1]})")
 
     # --- planning time per scene ---------------------------------------------------------------
     rng = np.random.default_rng(0)
-    frames = rng.integers(0, 255, size=(D.K + 2, 64, 128, 3), dtype=np.uint8)
+    frames = rng.integers(0, 255, size=(D.K + 2, img_h, img_w, 3), dtype=np.uint8)
     a_hist = rng.normal(size=(D.K, 3)) * [2.0, 0.1, 0.05]
     plan_rows = []
     autocast_dev = "cuda" if dev.startswith("cuda") else "cpu"
@@ -155,7 +170,7 @@ def main():
         raise SystemExit(f"error: {e}")
     eager = {}
     for variant in ("ad-e2e-jepa", "jepa-wm"):
-        m = WorldModel(ModelConfig(variant=variant)).to(dev).eval()
+        m = WorldModel(cfg(variant)).to(dev).eval()
         for n in vocab:
             if variant == "jepa-wm" and n > args.dense_max:
                 continue
@@ -168,7 +183,7 @@ def main():
     # --- where the eager rollout's time goes: self time per aten op, the top ones --------------
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
-        m = WorldModel(ModelConfig()).to(dev).eval()
+        m = WorldModel(cfg()).to(dev).eval()
         cand = np.cumsum(rng.normal(size=(256, D.F, 3)) * [2.0, 0.2, 0.05], axis=1)
         run = planner(m, cand)
         run()                                                                 # warm-up
@@ -191,8 +206,8 @@ def main():
         spec = importlib.util.spec_from_file_location("model_against", args.against)
         other = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(other)
-        this_m = WorldModel(ModelConfig()).to(dev).eval()
-        that_m = other.WorldModel(other.ModelConfig()).to(dev).eval()
+        this_m = WorldModel(cfg()).to(dev).eval()
+        that_m = other.WorldModel(other.ModelConfig(img_h=img_h, img_w=img_w)).to(dev).eval()
         try:
             that_m.load_state_dict(this_m.state_dict())
         except RuntimeError as e:
@@ -221,7 +236,7 @@ def main():
         for variant in ("ad-e2e-jepa", "jepa-wm"):
             if variant == "jepa-wm" and vocab[0] > args.dense_max:
                 continue
-            m = WorldModel(ModelConfig(variant=variant)).to(dev).eval()
+            m = WorldModel(cfg(variant)).to(dev).eval()
             m.predictor = torch.compile(m.predictor)
             t0 = time.perf_counter()
             planner(m, np.zeros((vocab[0], D.F, 3)))(); sync()
