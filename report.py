@@ -279,7 +279,10 @@ def report(out):
         rows = [[r["model"], r["vocab"], f"{r['time_s']:.3f}", f"{r['rollout_gflops']:.0f}", f"{100 * r['mfu']:.1f}"] for r in b["plan"]]
         md += ["## Speed (`bench.py`)\n", md_table(["model", "N", "s / scene", "rollout GFLOP/s",
                                                        f"% of {b.get('dtype', 'bf16')} matmul peak"], rows), "",
-               f"Speedup over JEPA-WM: {', '.join(f'{v:.1f}x at N = {k}' for k, v in b['speedup_vs_jepa_wm'].items())}; "
+               f"Speedup over JEPA-WM: {', '.join(f'{v:.1f}x at N = {k}' for k, v in b['speedup_vs_jepa_wm'].items())}"
+               # the two timed alternately (bench.py since the fortieth session): the ratio the host's drift cancels from
+               + (f" ({b['paired_speedup_vs_jepa_wm']['eager']['speedup']:.1f}x paired at N = "
+                  f"{b['paired_speedup_vs_jepa_wm']['vocab']})" if "paired_speedup_vs_jepa_wm" in b else "") + "; "
                f"matmul peak {b['matmul_gflops_float32']:.0f} GFLOP/s fp32, {b['matmul_gflops_bfloat16']:.0f} bf16; "
                f"training step {1000 * b['train']['step_s']:.0f} ms ({b['train']['samples_per_s']:.0f} samples/s, "
                f"{100 * b['train']['mfu_fp32']:.1f} % of the fp32 peak); peak memory {b['peak_memory_mb']:.0f} MB.\n"]

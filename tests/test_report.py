@@ -93,3 +93,19 @@ def test_the_rollout_rows_label_is_the_command_of_its_ranking_term():
                 dict(R.RANK_DEFAULTS, rank_hard=2, rank_temp=0.05), dict(R.RANK_DEFAULTS, rank_hard=3, rank_hard_yaw=0.0), {}):
         a = train.parse_args(["--rollout"] + R.rank_flags(cfg).split())
         assert all(getattr(a, k) == cfg.get(k, v) for k, v in R.RANK_MISSING.items()), cfg
+
+
+def test_the_speed_line_gives_the_paired_speedup_where_bench_timed_it(tmp_path):
+    """bench.json as bench.py writes it: the rows' ratio always, the alternated pair's only where it ran
+    (bench.json files written before the fortieth session have no pair)."""
+    bench = dict(plan=[dict(model="ad-e2e-jepa", vocab=256, time_s=1.0, rollout_gflops=80.0, mfu=0.5),
+                       dict(model="jepa-wm", vocab=256, time_s=46.0, rollout_gflops=40.0, mfu=0.25)],
+                 speedup_vs_jepa_wm={"256": 46.0}, matmul_gflops_float32=160.0, matmul_gflops_bfloat16=1.0,
+                 train=dict(step_s=0.2, samples_per_s=320.0, mfu_fp32=0.3), peak_memory_mb=2000.0, dtype="fp32")
+    write(tmp_path / "bench.json", bench)
+    line = [l for l in R.report(str(tmp_path))[1].splitlines() if l.startswith("Speedup over JEPA-WM")]
+    assert line == [line[0]] and "46.0x at N = 256;" in line[0] and "paired" not in line[0]
+    bench["paired_speedup_vs_jepa_wm"] = {"vocab": 256, "eager": dict(ad_e2e_jepa_s=1.0, jepa_wm_s=43.0, speedup=43.04)}
+    write(tmp_path / "bench.json", bench)
+    line = [l for l in R.report(str(tmp_path))[1].splitlines() if l.startswith("Speedup over JEPA-WM")][0]
+    assert "46.0x at N = 256 (43.0x paired at N = 256);" in line
