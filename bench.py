@@ -130,6 +130,10 @@ def main():
     frames = rng.integers(0, 255, size=(D.K + 2, img_h, img_w, 3), dtype=np.uint8)
     a_hist = rng.normal(size=(D.K, 3)) * [2.0, 0.1, 0.05]
     plan_rows = []
+
+    def random_candidates(n):
+        """n random action sequences (N, F, 3): cumulative steps of ~2 m forward, small lateral and yaw."""
+        return np.cumsum(rng.normal(size=(n, D.F, 3)) * [2.0, 0.2, 0.05], axis=1)
     autocast_dev = "cuda" if dev.startswith("cuda") else "cpu"
     peak_plan = res["matmul_gflops_bfloat16"] if args.dtype == "bf16" else peak
 
@@ -142,7 +146,7 @@ def main():
 
     def time_plan(label, m, n, plain=False):
         """Median s/scene of planning n random candidates with m; appends a row and prints it."""
-        cand = np.cumsum(rng.normal(size=(n, D.F, 3)) * [2.0, 0.2, 0.05], axis=1)
+        cand = random_candidates(n)
         t = timeit(planner(m, cand, plain), reps=args.reps if n <= 1024 else 1, warmup=1 if n <= 2048 else 0,
                    sync=sync)
         # the FLOPs of the rollout that ran (chunks of 256 candidates, as plan_costs splits them)
@@ -157,7 +161,7 @@ def main():
     def paired_speedup(name, ms):
         """The two models (plan_rollout) timed alternately at the first N: the median paired ratio, which
         the host's drift over the minutes between the rows above cancels from."""
-        cand = np.cumsum(rng.normal(size=(vocab[0], D.F, 3)) * [2.0, 0.2, 0.05], axis=1)
+        cand = random_candidates(vocab[0])
         t_a, t_d, ratio = alternate(planner(ms["ad-e2e-jepa"], cand), planner(ms["jepa-wm"], cand), args.reps, sync)
         res.setdefault("paired_speedup_vs_jepa_wm", {"vocab": vocab[0]})[name] = dict(
             ad_e2e_jepa_s=t_a, jepa_wm_s=t_d, speedup=ratio)
@@ -184,7 +188,7 @@ def main():
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
         m = WorldModel(cfg()).to(dev).eval()
-        cand = np.cumsum(rng.normal(size=(256, D.F, 3)) * [2.0, 0.2, 0.05], axis=1)
+        cand = random_candidates(256)
         run = planner(m, cand)
         run()                                                                 # warm-up
         acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if dev.startswith("cuda") else [])
@@ -213,7 +217,7 @@ def main():
         except RuntimeError as e:
             raise SystemExit(f"error: --against {args.against}: its WorldModel has other parameters than this "
                              f"model.py's, so the two cannot run the same weights ({str(e).splitlines()[0]})")
-        cand = np.cumsum(rng.normal(size=(vocab[0], D.F, 3)) * [2.0, 0.2, 0.05], axis=1)
+        cand = random_candidates(vocab[0])
         res["against"] = {"model_py": args.against}
         for plain in (False, True):
             with torch.autocast(autocast_dev, dtype=torch.bfloat16, enabled=args.dtype == "bf16"):

@@ -147,9 +147,9 @@ def perfect_costs(model, ds, i, cand_poses, batch=256, views=None):
     # the goal frame is embedded in the same call as every chunk of views: a matmul may round an
     # image differently in batches of different sizes (on some CPUs), and then a view that IS the
     # goal frame (the true path's) would cost ~1e-14 instead of exactly 0
-    costs = []
-    for j in range(0, len(views), batch - 1):
-        frames = np.concatenate([goal, views[j:j + batch - 1]])               # (1+n, H, W, 3)
+    costs, step = [], max(1, batch - 1)                                        # views per call, beside the goal
+    for j in range(0, len(views), step):
+        frames = np.concatenate([goal, views[j:j + step]])                    # (1+n, H, W, 3)
         z = model.embed(torch.from_numpy(frames).to(dev).permute(0, 3, 1, 2)[:, None])[:, 0]
         costs.append((z[1:] - z[:1]).flatten(1).float().pow(2).sum(1))       # (n,) ||z_view - z_goal||^2
     return torch.cat(costs).cpu().numpy()
