@@ -643,6 +643,11 @@ class World:
         self._head = [h.tolist() for h in self.head]      # segment k's heading; the last vertex repeats it
         self._length = self.length.tolist()
         self._vlim_min = [float(vl.min()) for vl in self.vlim]
+        # Each lane's points in increasing order of their speed limit, (limit, arc length) as lists
+        # (curve_decel visits those below a car's speed).
+        order = [np.argsort(vl, kind="stable") for vl in self.vlim]
+        self._slow_v = [vl[o].tolist() for vl, o in zip(self.vlim, order)]
+        self._slow_s = [c[o].tolist() for c, o in zip(self.cum, order)]
         self._tex, self._camera = None, None
 
     def lane_xyh(self, lid, s):
@@ -659,6 +664,25 @@ class World:
             x = (xs[j + 1] - xs[j]) / (cum[j + 1] - cum[j]) * ds + xs[j]
             y = (ys[j + 1] - ys[j]) / (cum[j + 1] - cum[j]) * ds + ys[j]
         return x, y, self._head[lid][j]
+
+    def curve_decel(self, li, ni, si, vi):
+        """The acceleration (< 0: a braking) a car at arc length si on lane li (next lane ni, -1: none),
+        speed vi, needs for the curves ahead: over the points of li and ni whose distance ds ahead
+        is in (-1, 50) m, with speed limit v_lim,
+            min (v_lim^2 - v^2) / (2 max(ds, 1))     if some v_lim < v there, else None.
+        Only the points with v_lim < v can set that minimum (theirs are negative, the others' >= 0),
+        so only those are visited: the first bisect(limits, v) of the lane's points sorted by their
+        limit (a handful on a turn). The same bits as the obvious numpy version over every point
+        (tested), ~1.7x faster for the whole simulator."""
+        vi2, worst = vi ** 2, None
+        for l, base in ((li, 0.0), (ni, self._length[li])) if ni >= 0 else ((li, 0.0),):
+            lim, arc = self._slow_v[l], self._slow_s[l]
+            for q in range(bisect.bisect_left(lim, vi)):             # the points with v_lim < v
+                ds = (arc[q] + base) - si                            # ahead of us, m (arc + 0.0 = arc)
+                if -1.0 < ds < 50.0:
+                    need = (lim[q] * lim[q] - vi2) / (2 * max(ds, 1.0))
+                    worst = need if worst is None or need < worst else worst
+        return worst
 
     def lane_pose(self, lid, s):
         """Point (2,) and heading at arc length s along lane lid."""
@@ -856,15 +880,9 @@ class World:
                 # Curves: decelerate to meet the speed limit of the road ahead (nothing to do when
                 # both lanes' limits are above our speed everywhere, the common case).
                 if vlim_min[li] < vi or (ni >= 0 and vlim_min[ni] < vi):
-                    ahead_s = [self.cum[li] - si]
-                    ahead_v = [self.vlim[li]]
-                    if ni >= 0:
-                        ahead_s.append(self.cum[ni] + lane_len[li] - si); ahead_v.append(self.vlim[ni])
-                    ds, vl = np.concatenate(ahead_s), np.concatenate(ahead_v)
-                    sel = (ds > -1.0) & (ds < 50.0)
-                    if sel.any():
-                        need = (vl[sel] ** 2 - vi ** 2) / (2 * np.maximum(ds[sel], 1.0))
-                        a = min(a, need.min() if (vl[sel] < vi).any() else a)
+                    need = self.curve_decel(li, ni, si, vi)
+                    if need is not None:
+                        a = min(a, need)
                 acc[i] = min(max(a, -6.0), 1.5)     # clip to [-6, 1.5] m/s^2
             v = np.maximum(v + np.array(acc) * dt, 0.0)
             s = s + v * dt

@@ -39,6 +39,28 @@ def test_lane_lookup_is_np_interp():
             assert w.lane_xyh(lid, float(s)) == want
 
 
+def test_curve_rule_is_the_numpy_formula():
+    """World.curve_decel (the simulator's curve rule, visiting only the points slower than the car)
+    returns the bits of the obvious numpy version over every point of the lane and the next one."""
+    cfg = D.DataConfig.tiny()
+    w = D.World(D.build_map(3, cfg.world), cfg.world)
+    rng = np.random.default_rng(1)
+    succ, seen = w.m["lane_succ"], {"none": 0, "some": 0}
+    for li in range(len(w.lanes)):
+        for ni in [-1] + [int(c) for c in succ[li] if c >= 0]:
+            for si, vi in zip(rng.uniform(-2, w.length[li] + 2, 12), rng.uniform(0.5, 14.0, 12)):
+                si, vi = float(si), float(vi)
+                ds = np.concatenate([w.cum[li] - si] + ([w.cum[ni] + w.length[li] - si] if ni >= 0 else []))
+                vl = np.concatenate([w.vlim[li]] + ([w.vlim[ni]] if ni >= 0 else []))
+                sel = (ds > -1.0) & (ds < 50.0)
+                want = None
+                if (vl[sel] < vi).any():
+                    want = float(((vl[sel] ** 2 - vi ** 2) / (2 * np.maximum(ds[sel], 1.0))).min())
+                got = w.curve_decel(li, ni, si, vi)
+                assert got == want, (li, ni, si, vi, got, want)
+                seen["none" if want is None else "some"] += 1
+    assert min(seen.values()) > 50, seen                # both outcomes are exercised
+
 def test_windows_stay_inside_one_log(tiny_data):
     ds = D.Dataset(tiny_data, "train")
     starts = np.cumsum([0] + [(len(l["ego"]) - 1) // D.STEP + 1 for l in ds.logs])
