@@ -20,7 +20,8 @@
 # ~40 min a seed (training 21-23 min, three 660-scene plans 5.5-6 min each); the default on the
 # matched scenes 0.4 min; candidate sweep 11 min as six runs, ~5 by its
 # per-scene times as the one pass below; transfer 2.4 + 5 min a seed (random, pretrained
-# arm); bench 3.3 min. SEEDS=1: ~2 h; SEEDS=3: ~3.5 h. Those hosts had AMX: plan.py and bench.py
+# arm); bench 3.3 min (before its alternated timing, ~1 min more by the dense model's 13.6 s a
+# scene there; not re-timed). SEEDS=1: ~2 h; SEEDS=3: ~3.5 h. Those hosts had AMX: plan.py and bench.py
 # plan in bf16 there and in fp32 on a CPU without native bf16 (--dtype auto), whose plans then
 # differ from the Results within bf16's rounding noise; such a host (a Skylake Xeon) ran 2.5-3x
 # slower at everything.
