@@ -61,6 +61,7 @@ def test_curve_rule_is_the_numpy_formula():
                 seen["none" if want is None else "some"] += 1
     assert min(seen.values()) > 50, seen                # both outcomes are exercised
 
+
 def test_windows_stay_inside_one_log(tiny_data):
     ds = D.Dataset(tiny_data, "train")
     starts = np.cumsum([0] + [(len(l["ego"]) - 1) // D.STEP + 1 for l in ds.logs])
