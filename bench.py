@@ -252,10 +252,9 @@ def main():
         if "jepa-wm" in compiled:
             paired_speedup("compiled", compiled)
     res["plan"] = plan_rows
-    t_ad = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "ad-e2e-jepa"}
-    t_dense = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "jepa-wm"}
-    t_comp = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "ad-e2e-jepa (compiled)"}
-    t_dense_comp = {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == "jepa-wm (compiled)"}
+    times = lambda label: {r["vocab"]: r["time_s"] for r in plan_rows if r["model"] == label}   # N -> s / scene
+    t_ad, t_dense = times("ad-e2e-jepa"), times("jepa-wm")
+    t_comp, t_dense_comp = times("ad-e2e-jepa (compiled)"), times("jepa-wm (compiled)")
     t_plain = {r["model"][:-len(" (plain rollout)")]: r["time_s"] for r in plan_rows if r["model"].endswith("(plain rollout)")}
     t_first = {r["model"]: r["time_s"] for r in plan_rows if r["vocab"] == vocab[0]}
     res["plan_rollout_speedup"] = {v: t_plain[v] / t_first[v] for v in t_plain}

@@ -644,12 +644,12 @@ class World:
         self._ys = [p[:, 1].tolist() for p in self.lanes]
         self._head = [h.tolist() for h in self.head]      # segment k's heading; the last vertex repeats it
         self._length = self.length.tolist()
-        self._vlim_min = [float(vl.min()) for vl in self.vlim]
         # Each lane's points in increasing order of their speed limit, (limit, arc length) as lists
-        # (curve_decel visits those below a car's speed).
+        # (curve_decel visits those below a car's speed); the first is the lane's lowest limit.
         order = [np.argsort(vl, kind="stable") for vl in self.vlim]
         self._slow_v = [vl[o].tolist() for vl, o in zip(self.vlim, order)]
         self._slow_s = [c[o].tolist() for c, o in zip(self.cum, order)]
+        self._vlim_min = [lim[0] for lim in self._slow_v]
         self._tex, self._camera = None, None
 
     def lane_xyh(self, lid, s):
