@@ -113,7 +113,8 @@ def main():
     torch.manual_seed(0)
     args.dtype = P.resolve_dtype(args.dtype, dev)
     res = {"device": dev, "threads": torch.get_num_threads(), "dtype": args.dtype, "native_bf16": P.native_bf16(dev),
-           "img": [img_h, img_w], "grid": list(cfg().grid)}
+           "img": [img_h, img_w], "grid": list(cfg().grid),
+           "malloc_kept": P.keep_freed_memory()}                   # as plan.py plans (both models alike)
 
     # --- the yardstick: dense matmul throughput --------------------------------------------
     for dt in (torch.float32, torch.bfloat16):
@@ -123,7 +124,8 @@ def main():
     peak = res["matmul_gflops_float32"]
     print(f"device {dev} ({res['threads']} threads): matmul fp32 {peak:.0f} GFLOP/s, "
           f"bf16 {res['matmul_gflops_bfloat16']:.0f} GFLOP/s ({'native' if res['native_bf16'] else 'emulated'}); "
-          f"planning in {args.dtype}, {img_h}x{img_w} frames (patch grid {res['grid'][0]}x{res['grid'][1]})")
+          f"planning in {args.dtype}, {img_h}x{img_w} frames (patch grid {res['grid'][0]}x{res['grid'][1]}); "
+          f"malloc {'keeps freed memory' if res['malloc_kept'] else 'as the C library sets it'} (plan.keep_freed_memory)")
 
     # --- planning time per scene ---------------------------------------------------------------
     rng = np.random.default_rng(0)

@@ -23,6 +23,7 @@ plans as it does: the rank correlation of its costs with the perfect model's (pr
 perfect row), and `--distance-sweep N` (does it know how far a candidate goes?).
 """
 import argparse
+import ctypes
 import glob
 import json
 import os
@@ -55,6 +56,34 @@ def native_bf16(device):
 def resolve_dtype(dtype, device):
     """--dtype auto -> "bf16" where native_bf16(device), else "fp32"; "bf16" / "fp32" as given."""
     return ("bf16" if native_bf16(device) else "fp32") if dtype == "auto" else dtype
+
+
+def keep_freed_memory():
+    """Make glibc's malloc keep the memory a rollout frees for the next one, instead of handing it
+    back to the kernel and page-faulting it in again. Returns whether the allocator took the
+    settings (False where the C library is not glibc: macOS, Windows, musl; nothing changes there).
+
+    A scene's rollout allocates and frees activations of a few MB hundreds of times. By default
+    glibc (mallopt(3)) serves blocks above a moving threshold (128 KB at start, raised to the size
+    of each mapped block freed, at most 32 MB) with mmap and unmaps them on free, and gives the
+    free top of its heap back to the kernel once it exceeds twice that threshold; memory given
+    back is page-faulted in again, zeroed, by the next call that touches it. On the AMD host some
+    planning processes ran at ~120-150k page faults a scene, others at a tenth of that, from one
+    run of the same command to the next; `python plan.py --vocab 256` took 14:11 and 14:15 (1.15-
+    1.17 s a scene, 78-88 M faults) without this call and 12:21 (0.96 s, 5.6 M) with it (README,
+    Planning). The fixed settings keep freed memory in the heap: blocks up to 32 MB (glibc's
+    largest threshold) come from it, its free top is kept up to 1 GB, and it grows 64 MB at a
+    time. The costs are the same bits (only where the memory comes from changes). Training's
+    step times were the same with and without it (its activations live until the backward pass),
+    so train.py does not call it. The peak memory is about the same (max RSS 1.29 against 1.26 GB
+    on the test split), held until the process exits."""
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (AttributeError, OSError, TypeError):  # no mallopt in this C library
+        return False
+    M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD = -1, -2, -3              # glibc's <malloc.h>
+    settings = ((M_MMAP_THRESHOLD, 32 << 20), (M_TRIM_THRESHOLD, 1 << 30), (M_TOP_PAD, 64 << 20))
+    return all([mallopt(k, v) == 1 for k, v in settings])                    # 1: taken (musl's stub: 0)
 
 
 def find_latest_ckpt(out="out"):
@@ -406,6 +435,7 @@ def vocab_sizes(text):
 
 if __name__ == "__main__":
     args = parse_args()
+    keep_freed_memory()                          # before the first rollout allocates (see its docstring)
     if args.batch < 1:
         sys.exit(f"error: --batch {args.batch}: the candidates per rollout call must be a positive integer")
     device = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")

@@ -1,9 +1,13 @@
 """plan.py: an oracle world model finds the ground truth; batched planning equals one-by-one;
-the script runs end to end and rejects bad input."""
+the script runs end to end and rejects bad input; it keeps freed memory (glibc)."""
 import json
 import os
+import platform
+import subprocess
+import sys
 
 import numpy as np
+import pytest
 import torch
 
 import data as D
@@ -251,6 +255,42 @@ def test_auto_dtype_is_bf16_only_where_the_hardware_multiplies_bf16(monkeypatch)
         monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda ok=ok: ok)
         assert P.resolve_dtype("auto", "cuda:0") == want
     assert P.resolve_dtype("auto", "mps") == "fp32"
+
+
+# A fresh process allocates three 30 MB blocks from its heap, touches them, frees them, and prints
+# by how many MB the heap shrank (memory the next rollout would page-fault in again).
+_HEAP_PROBE = """
+import ctypes
+{setup}
+libc = ctypes.CDLL(None)
+libc.sbrk.restype, libc.sbrk.argtypes = ctypes.c_void_p, [ctypes.c_ssize_t]
+libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, [ctypes.c_size_t]
+libc.free.argtypes, libc.memset.argtypes = [ctypes.c_void_p], [ctypes.c_void_p, ctypes.c_int, ctypes.c_size_t]
+n = 30 << 20
+p = libc.malloc(n); libc.memset(p, 1, n); libc.free(p)   # glibc's default: mapped, and its threshold -> 30 MB
+blocks = [libc.malloc(n) for _ in range(3)]
+top = libc.sbrk(0)
+assert all(q < top for q in blocks), "the blocks are not in the heap"
+for q in blocks: libc.memset(q, 1, n)
+for q in blocks: libc.free(q)
+print((top - libc.sbrk(0)) >> 20)
+"""
+
+
+def test_keep_freed_memory_stops_glibc_giving_the_heap_back():
+    # plan.keep_freed_memory's thresholds, observed through the program break: by default glibc
+    # trims 90 MB of free heap top (above twice its 30 MB threshold); after the call it keeps them.
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        pytest.skip("glibc's malloc settings")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+    def shrank(setup):
+        r = subprocess.run([sys.executable, "-c", _HEAP_PROBE.format(setup=setup)], capture_output=True,
+                           text=True, cwd=root, timeout=120)
+        assert r.returncode == 0, r.stderr
+        return int(r.stdout)
+    assert shrank("") >= 60                                                # the control: given back
+    assert shrank("import plan; assert plan.keep_freed_memory()") == 0     # kept for the next call
 
 
 def test_whitening_from_errors_against_numpy():
