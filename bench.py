@@ -97,6 +97,7 @@ def main():
                          "128x256 gives 16x32: the speedup against the grid; the training rows keep 64x128)")
     ap.add_argument("--json", default="bench.json")
     args = ap.parse_args()
+    malloc_kept = P.keep_freed_memory()          # as plan.py plans, before anything allocates (both models alike)
     if args.against and not os.path.isfile(args.against):
         raise SystemExit(f"error: --against {args.against}: no such file; write the other version first, "
                          f"e.g. git show HEAD~1:model.py > /tmp/model_old.py")
@@ -113,8 +114,7 @@ def main():
     torch.manual_seed(0)
     args.dtype = P.resolve_dtype(args.dtype, dev)
     res = {"device": dev, "threads": torch.get_num_threads(), "dtype": args.dtype, "native_bf16": P.native_bf16(dev),
-           "img": [img_h, img_w], "grid": list(cfg().grid),
-           "malloc_kept": P.keep_freed_memory()}                   # as plan.py plans (both models alike)
+           "img": [img_h, img_w], "grid": list(cfg().grid), "malloc_kept": malloc_kept}
 
     # --- the yardstick: dense matmul throughput --------------------------------------------
     for dt in (torch.float32, torch.bfloat16):
