@@ -71,10 +71,15 @@ class _TrigSums(torch.autograd.Function):
         ctx.save_for_backward(x, t)
         L, B, M = x.shape
         ctx.rows = rows = rows or group_chunk(x)
+        # The first knot is t_0 = 0 (epps_pulley_weights): cos(0 x) = 1 and sin(0 x) = 0 exactly,
+        # so its sums are B and 0 and its gradient term t_0 (...) is 0. Filled in, not computed:
+        # the values and gradients are bit for bit those of the full loop (tested), for 1/K less work.
+        ctx.k0 = k0 = int(t[0].item() == 0)
         out = x.new_empty(2, L, M, len(t))
+        out[0, :, :, :k0], out[1, :, :, :k0] = B, 0.0
         for a in range(0, L, rows):
             xs = x[a:a + rows]                              # (rows, B, M): a cache-sized chunk
-            for k in range(len(t)):
+            for k in range(k0, len(t)):
                 tx = xs * t[k]                              # (rows, B, M)
                 out[0, a:a + rows, :, k] = tx.cos().sum(1)
                 out[1, a:a + rows, :, k] = tx.sin().sum(1)
@@ -85,11 +90,20 @@ class _TrigSums(torch.autograd.Function):
         x, t = ctx.saved_tensors
         rows = ctx.rows
         gx = torch.zeros_like(x)
+        # dL/dx_lbm = sum_k t_k (g_s[l, m, k] cos(t_k x_lbm) - g_c[l, m, k] sin(t_k x_lbm)), knot by knot.
+        # g with the knots before the directions, (2, L, K, M), so that each knot's (rows, 1, M) slice
+        # broadcast over the batch is contiguous; and each product written into its own buffer (the
+        # same operations in the same order as t_k * (g_s * cos - g_c * sin), so the same bits).
+        # ~1.2x faster than the expression written out on 2 CPU cores (bench.py's SIGReg row).
+        gT = g.transpose(2, 3).contiguous()                 # (2, L, K, M)
         for a in range(0, x.shape[0], rows):
-            xs, gs, g_c, g_s = x[a:a + rows], gx[a:a + rows], g[0, a:a + rows, None], g[1, a:a + rows, None]
-            for k in range(len(t)):
+            xs, gs = x[a:a + rows], gx[a:a + rows]          # (rows, B, M) each; gs is gx's chunk
+            for k in range(ctx.k0, len(t)):
+                g_c, g_s = gT[0, a:a + rows, k, None], gT[1, a:a + rows, k, None]   # (rows, 1, M) each
                 tx = xs * t[k]                              # (rows, B, M)
-                gs += t[k] * (g_s[..., k] * tx.cos() - g_c[..., k] * tx.sin())   # in place: gx's chunk
+                c = tx.cos().mul_(g_s)                      # g_s cos(t x)
+                c -= tx.sin_().mul_(g_c)                    # - g_c sin(t x)  (tx is not needed after)
+                gs += c.mul_(t[k])                          # in place: gx's chunk
         return gx, None, None
 
 

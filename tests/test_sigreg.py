@@ -216,6 +216,33 @@ def test_fused_trig_sums_match_reference():
     assert torch.autograd.gradcheck(lambda v: _TrigSums.apply(v, t.double()), (x[:1, :4, :2].detach().requires_grad_(),))
 
 
+def test_trig_sums_shortcuts_keep_the_plain_loops_bits():
+    # _TrigSums fills in the knot t_0 = 0 instead of computing it and writes its backward's products
+    # into buffers; the loop below computes every knot as the formulas read. Same bits: the sums,
+    # the gradient (compared as integers, so a -0 against a +0 would fail) and SIGReg's value.
+    from sigreg import _TrigSums, epps_pulley_weights
+    g = torch.Generator().manual_seed(0)
+    t, w = epps_pulley_weights()
+    x = 1.5 * torch.randn(10, 16, 8, generator=g)                           # float32, as in training
+    x[:, :, 0] = -x[:, :, 0].abs()              # a direction with every sample < 0: sin(0 x) sums to -0
+    up = torch.randn(2, 10, 8, 17, generator=g)                             # the incoming gradient
+    plain, gx_plain = torch.empty(2, 10, 8, 17), torch.zeros_like(x)
+    for k in range(len(t)):
+        tx = x * t[k]                                                       # (L, B, M)
+        plain[0, ..., k], plain[1, ..., k] = tx.cos().sum(1), tx.sin().sum(1)
+        gx_plain += t[k] * (up[1, :, None, :, k] * tx.cos() - up[0, :, None, :, k] * tx.sin())
+    assert t[0] == 0
+    for rows in (10, 3):
+        xr = x.clone().requires_grad_()
+        y = _TrigSums.apply(xr, t, rows)
+        gx, = torch.autograd.grad((y * up).sum(), xr)
+        assert torch.equal(y, plain) and torch.equal(gx.view(torch.int32), gx_plain.view(torch.int32))
+        # SIGReg's statistic from either: N sum_k w_k ((ECF_re - phi)^2 + ECF_im^2), averaged
+        stat = [(16 * ((s[0] / 16 - torch.exp(-0.5 * t ** 2)) ** 2 + (s[1] / 16) ** 2) * w).sum(-1).mean()
+                for s in (y.detach(), plain)]
+        assert torch.equal(stat[0].view(torch.int32), stat[1].view(torch.int32))
+
+
 def test_trig_sums_in_cache_sized_chunks_are_bit_identical():
     # _TrigSums runs over chunks of groups on a CPU (sigreg.group_chunk): the same arithmetic on
     # every element in the same order, so any chunk size gives the same bits, values and gradients.
