@@ -1075,7 +1075,9 @@ def build_dataset(out, cfg: DataConfig, workers=2, force=False, verbose=True, ma
     vocab = build_vocab(train.poses[:, K + 1:], cfg.vocab_size, seed=cfg.seed)
     np.save(os.path.join(tmp, "vocab.npy"), vocab)
     t_vocab = time.time() - t1
-    stats = {split: Dataset(tmp, split, load_frames=False).statistics() for split in ("train", "val", "test")}
+    # (the train split is already open: its index of 47k windows takes ~2 s to build)
+    stats = {split: (train if split == "train" else Dataset(tmp, split, load_frames=False)).statistics()
+             for split in ("train", "val", "test")}
     meta.update(stats=stats, seconds=dict(generate=round(t_gen, 1), vocab=round(t_vocab, 1)))
     with open(os.path.join(tmp, "dataset.json"), "w") as fh:
         json.dump(meta, fh, indent=1, sort_keys=True)
