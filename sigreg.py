@@ -71,9 +71,10 @@ class _TrigSums(torch.autograd.Function):
         ctx.save_for_backward(x, t)
         L, B, M = x.shape
         ctx.rows = rows = rows or group_chunk(x)
-        # The first knot is t_0 = 0 (epps_pulley_weights): cos(0 x) = 1 and sin(0 x) = 0 exactly,
-        # so its sums are B and 0 and its gradient term t_0 (...) is 0. Filled in, not computed:
-        # the values and gradients are bit for bit those of the full loop (tested), for 1/K less work.
+        # The first knot is t_0 = 0 (epps_pulley_weights): cos(0 x) = 1 and sin(0 x) = +-0 exactly,
+        # so its sums are B and 0 (the loop's can be -0, which squares to the same 0 in SIGReg) and
+        # its gradient term t_0 (...) adds only zeros. Filled in, not computed: SIGReg's value and
+        # gradient are bit for bit those of the full loop (tested), for 1/K less work.
         ctx.k0 = k0 = int(t[0].item() == 0)
         out = x.new_empty(2, L, M, len(t))
         out[0, :, :, :k0], out[1, :, :, :k0] = B, 0.0
@@ -94,7 +95,8 @@ class _TrigSums(torch.autograd.Function):
         # g with the knots before the directions, (2, L, K, M), so that each knot's (rows, 1, M) slice
         # broadcast over the batch is contiguous; and each product written into its own buffer (the
         # same operations in the same order as t_k * (g_s * cos - g_c * sin), so the same bits).
-        # ~1.2x faster than the expression written out on 2 CPU cores (bench.py's SIGReg row).
+        # With the knot t_0 skipped: forward + backward ~1.2x faster than the expression written out at
+        # train.py's shapes on 2 CPU cores (timed alternately, README Speed).
         gT = g.transpose(2, 3).contiguous()                 # (2, L, K, M)
         for a in range(0, x.shape[0], rows):
             xs, gs = x[a:a + rows], gx[a:a + rows]          # (rows, B, M) each; gs is gx's chunk
