@@ -77,7 +77,8 @@ class _TrigSums(torch.autograd.Function):
         # gradient are bit for bit those of the full loop (tested), for 1/K less work.
         ctx.k0 = k0 = int(t[0].item() == 0)
         out = x.new_empty(2, L, M, len(t))
-        out[0, :, :, :k0], out[1, :, :, :k0] = B, 0.0
+        if k0:
+            out[0, :, :, 0], out[1, :, :, 0] = B, 0.0
         for a in range(0, L, rows):
             xs = x[a:a + rows]                              # (rows, B, M): a cache-sized chunk
             for k in range(k0, len(t)):

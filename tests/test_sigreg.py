@@ -218,7 +218,8 @@ def test_fused_trig_sums_match_reference():
 
 def test_trig_sums_shortcuts_keep_the_plain_loops_bits():
     # _TrigSums fills in the knot t_0 = 0 instead of computing it and writes its backward's products
-    # into buffers; the loop below computes every knot as the formulas read. Same bits: the sums,
+    # into buffers; the loop below computes every knot as the formulas read (trig_sums_reference sums
+    # its (L, B, M, K) tensor in another order, so it is equal only to rounding). Same bits: the sums,
     # the gradient (compared as integers, so a -0 against a +0 would fail) and SIGReg's value.
     from sigreg import _TrigSums, epps_pulley_weights
     g = torch.Generator().manual_seed(0)
