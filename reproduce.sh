@@ -55,9 +55,11 @@ STEPS=${STEPS:-3000}
 # the last horizon alone, at weight 0.3. The paper's rollout loss alone, the default until the
 # twenty-sixth session, whose Results are kept in docs/results-norank.md:
 #   RANK="--rank-weight 0" OUT=out/repro72 bash reproduce.sh
-# and the best 72-map recipe measured, at the 30-minute cap from nothing (27:50 to 34:19 on the
-# hosts seen), the term at every horizon on every other step:
+# the best 72-map recipe with Eq. 13 until the twenty-sixth session, at the 30-minute cap from
+# nothing (27:50 to 34:19 on the hosts seen), the term at every horizon on every other step:
 #   BATCH=32 STEPS=6000 RANK="--rank-weight 0.6 --rank-every 2 --no-rank-final" OUT=out/repro-stack bash reproduce.sh
+# and the next default's candidate (README Todo), a batch-16 warm start at the default's training time:
+#   BATCH=16 STEPS=8000 OUT=out/repro-bs16w8k bash reproduce.sh
 # (train.py DEFAULT_BATCH and DEFAULT_RANK_WEIGHT: the defaults, tested)
 DEFAULT_BATCH=64
 BATCH=${BATCH:-$DEFAULT_BATCH}
