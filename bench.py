@@ -300,7 +300,7 @@ def main():
     def trig_sums(rows):
         def run():
             xs.grad = None
-            (SG._TrigSums.apply(xs, tk, rows) * up).sum().backward()
+            (SG._TrigSums.apply(xs, tk, rows, sig.t0_is_zero) * up).sum().backward()
         return run
     rows = SG.group_chunk(xs)
     t_ch, t_whole, ratio = alternate(trig_sums(rows), trig_sums(xs.shape[0]), 2 * args.reps, sync)

@@ -64,10 +64,12 @@ class _TrigSums(torch.autograd.Function):
     recomputing cos/sin instead of storing them. Same values and gradients
     (tests/test_sigreg.py checks it against the one-liner), 5-10x faster on CPU.
     rows: groups per chunk (group_chunk(x) when None); any value gives the same bits.
+    t0_is_zero: the caller's word that t[0] == 0 (SIGReg's knots are linspace(0, t_max)); asking
+    t[0] here would stall a GPU on every call, waiting for the value to reach the host.
     """
 
     @staticmethod
-    def forward(ctx, x, t, rows=None):
+    def forward(ctx, x, t, rows=None, t0_is_zero=False):
         ctx.save_for_backward(x, t)
         L, B, M = x.shape
         ctx.rows = rows = rows or group_chunk(x)
@@ -75,7 +77,7 @@ class _TrigSums(torch.autograd.Function):
         # so its sums are B and 0 (the loop's can be -0, which squares to the same 0 in SIGReg) and
         # its gradient term t_0 (...) adds only zeros. Filled in, not computed: SIGReg's value and
         # gradient are bit for bit those of the full loop (tested), for 1/K less work.
-        ctx.k0 = k0 = int(t[0].item() == 0)
+        ctx.k0 = k0 = int(t0_is_zero)
         out = x.new_empty(2, L, M, len(t))
         if k0:
             out[0, :, :, 0], out[1, :, :, 0] = B, 0.0
@@ -107,7 +109,7 @@ class _TrigSums(torch.autograd.Function):
                 c = tx.cos().mul_(g_s)                      # g_s cos(t x)
                 c -= tx.sin_().mul_(g_c)                    # - g_c sin(t x)  (tx is not needed after)
                 gs += c.mul_(t[k])                          # in place: gx's chunk
-        return gx, None, None
+        return gx, None, None, None
 
 
 def trig_sums_reference(x, t):
@@ -148,6 +150,7 @@ class SIGReg(torch.nn.Module):
         self.register_buffer("t", t, persistent=False)  # (K,)
         self.register_buffer("weights", w, persistent=False)  # (K,)
         self.register_buffer("phi", torch.exp(-0.5 * t**2), persistent=False)  # (K,) N(0,1) CF
+        self.t0_is_zero = bool(t[0] == 0)  # known here, on the host, once (_TrigSums skips that knot)
 
     def forward(self, z, directions=None, generator=None):
         """
@@ -203,7 +206,7 @@ class SIGReg(torch.nn.Module):
             x = z @ directions  # (L, B, M)
         # Sums over the batch of cos(t x) and sin(t x): the ECF's real and imaginary parts
         # before dividing by N. Stacked so that DDP needs a single collective.
-        sums = _TrigSums.apply(x, t)  # (2, L, M, K) == trig_sums_reference(x, t)
+        sums = _TrigSums.apply(x, t, None, self.t0_is_zero)  # (2, L, M, K) == trig_sums_reference(x, t)
         n = torch.tensor(float(B), device=z.device, dtype=dtype)  # samples in the batch
 
         if distributed:

@@ -217,8 +217,8 @@ def test_fused_trig_sums_match_reference():
 
 
 def test_trig_sums_shortcuts_keep_the_plain_loops_bits():
-    # _TrigSums fills in the knot t_0 = 0 instead of computing it and writes its backward's products
-    # into buffers; the loop below computes every knot as the formulas read (trig_sums_reference sums
+    # _TrigSums fills in the knot t_0 = 0 instead of computing it when told (t0_is_zero, as SIGReg
+    # does) and writes its backward's products into buffers; the loop below computes every knot as the formulas read (trig_sums_reference sums
     # its (L, B, M, K) tensor in another order, so it is equal only to rounding). Same bits: the sums,
     # the gradient (compared as integers, so a -0 against a +0 would fail) and SIGReg's value.
     from sigreg import _TrigSums, epps_pulley_weights
@@ -232,10 +232,10 @@ def test_trig_sums_shortcuts_keep_the_plain_loops_bits():
         tx = x * t[k]                                                       # (L, B, M)
         plain[0, ..., k], plain[1, ..., k] = tx.cos().sum(1), tx.sin().sum(1)
         gx_plain += t[k] * (up[1, :, None, :, k] * tx.cos() - up[0, :, None, :, k] * tx.sin())
-    assert t[0] == 0
-    for rows in (10, 3):
+    assert t[0] == 0 and SIGReg().t0_is_zero
+    for rows, t0_is_zero in ((10, True), (3, True), (3, False)):
         xr = x.clone().requires_grad_()
-        y = _TrigSums.apply(xr, t, rows)
+        y = _TrigSums.apply(xr, t, rows, t0_is_zero)
         gx, = torch.autograd.grad((y * up).sum(), xr)
         assert torch.equal(y, plain) and torch.equal(gx.view(torch.int32), gx_plain.view(torch.int32))
         # SIGReg's statistic from either: N sum_k w_k ((ECF_re - phi)^2 + ECF_im^2), averaged
