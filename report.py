@@ -33,10 +33,10 @@ import numpy as np
 
 from metrics import KEYS as SUB      # the EPDMS sub-metrics in Table 4's column order (numpy only)
 
-# The main rows; {steps} and {flags} are filled in from the run's own train.json (reproduce.sh's
-# STEPS and RANK knobs).
+# The main rows; {steps}, {warm} and {flags} are filled in from the run's own train.json
+# (reproduce.sh's STEPS, WARM and RANK knobs).
 MAIN = (("ad-e2e-jepa", "AD-E2E-JEPA (`train.py`: {steps} single-step steps)"),
-        ("ad-e2e-jepa-rollout", "+ rollout (`train.py --rollout{flags}`: + {steps} rollout steps)"),
+        ("ad-e2e-jepa-rollout", "+ rollout (`train.py --rollout{flags}`: {warm}+ {steps} rollout steps)"),
         ("ad-e2e-jepa-nosigreg", "without SIGReg (`--no-sigreg`, {steps} steps)"))
 MATCHED = ("lewm", "dino-wm", "jepa-wm", "ad-e2e-jepa")
 # train.py --rollout's ranking-term settings by default (train.DEFAULT_RANK_WEIGHT and its flags'
@@ -45,6 +45,19 @@ MATCHED = ("lewm", "dino-wm", "jepa-wm", "ad-e2e-jepa")
 RANK_DEFAULTS = dict(rank_weight=0.3, rank_final=True, rank_horizon=8, rank_every=1, rank_negatives=3, rank_hard=0,
                      rank_hard_yaw=0.06, rank_temp=0.1)
 RANK_MISSING = dict(RANK_DEFAULTS, rank_weight=0.0, rank_final=False)
+# train.py --rollout's warm start by default (train.DEFAULT_WARM_STEPS x DEFAULT_WARM_BATCH, tested)
+WARM_DEFAULT = (8000, 16)
+
+
+def warm_of(config):
+    """A --rollout run's own warm start, as (flags on top of `train.py --rollout`, the label's words):
+    ('', '') for a run started from another (reproduce.sh's --init chain from the single-step row
+    above it, or --warm-steps 0), else its steps x batch, spelled out as flags where not the default."""
+    w, b = config.get("warm_steps", 0), config.get("warm_batch_size", 64)
+    if not w:
+        return "", ""
+    flags = "" if (w, b) == WARM_DEFAULT else f" --warm-steps {w} --warm-batch-size {b}"
+    return flags, f"a {w} × {b} single-step warm start "
 
 
 def rank_flags(config):
@@ -149,7 +162,9 @@ def report(out):
             continue
         keys = [k for k, _ in PLAN_COLS] + list(SUB) + ["cost_rank_corr", "scenes", "goal_dist"]
         t = load(os.path.join(out, f"{run}-s{seeds[0]}", "train.json"), missing)
-        label = label.format(steps=t["config"]["max_steps"] if t else "?", flags=rank_flags(t["config"]) if t else "")
+        wflags, warm = warm_of(t["config"]) if t else ("", "")
+        label = label.format(steps=t["config"]["max_steps"] if t else "?", warm=warm,
+                             flags=wflags + rank_flags(t["config"]) if t else "")
         main[run] = dict(label=label, seeds=len(plans), **{k: stats([p.get(k) for p in plans]) for k in keys})
         if ref is None:
             ref = plans[0]                       # reference rows: the same test scenes for every plan

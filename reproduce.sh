@@ -13,8 +13,8 @@
 #  - the MAIN rows (claims 3, 6): ad-e2e-jepa at its defaults, + rollout, and without SIGReg
 #    (500 steps: the collapse claim 6 is about shows within them), SEEDS seeds each, planned on
 #    the whole test split.
-# Wall time on 2 CPU cores, the default recipe (72 maps, 3000 + 500 steps, the ranking term at the
-# last horizon), summed from the measured parts of the pass the README's Results come from (README
+# Wall time on 2 CPU cores, the recipe of the README's Results (72 maps, 3000 + 500 steps, the
+# ranking term at the last horizon; WARM=3000x64), summed from the measured parts of its pass (README
 # "How these numbers were made"): the build ~6 min (generation and vocabulary 3.5, encoding the
 # frames once 2-3); matched rows 44 min (the three baselines' training dominates); the main rows
 # ~40 min a seed (training 21-23 min, three 660-scene plans 5.5-6 min each); the default on the
@@ -24,7 +24,9 @@
 # scene there; not re-timed). SEEDS=1: ~2 h; SEEDS=3: ~3.5 h. Those hosts had AMX: plan.py and bench.py
 # plan in bf16 there and in fp32 on a CPU without native bf16 (--dtype auto), whose plans then
 # differ from the Results within bf16's rounding noise; such a host (a Skylake Xeon) ran 2.5-3x
-# slower at everything.
+# slower at everything. Today's default (WARM=8000x16) trains each seed's warm start on its own,
+# ~10 min more a seed (its 8000 steps of batch 16 took 584-605 s on an AMD EPYC host): ~4 h with
+# SEEDS=3 on those hosts (not run as one pass).
 #
 # Resumable: the ~3.5 h of SEEDS=3 rarely fit one sitting, so rerunning the script after an
 # interruption (Ctrl-C, a crash, a closed laptop) picks up where it stopped. A step whose output
@@ -41,10 +43,11 @@ PLAN_DENSE=${PLAN_DENSE:-20}
 SWEEP_SCENES=${SWEEP_SCENES:-25}
 OUT=${OUT:-out/repro}
 # The training recipe: TRAIN_MAPS training maps (data.py --train-maps) and STEPS single-step steps
-# (train.py --max-steps; the rollout rows add 500). The defaults are data.py's and train.py's
-# defaults (72 and 3000, tested), the recipe of the README's Results.
-# TRAIN_MAPS=24 STEPS=4500 bash reproduce.sh (into another OUT) is the recipe that was the default
-# until the fifteenth session, whose tables are kept in docs/results-maps24.md.
+# (train.py --max-steps; the rollout rows add 500 after their warm start, WARM below). The defaults
+# are data.py's and train.py's defaults (72 and 3000, tested), the recipe of the README's Results.
+#   TRAIN_MAPS=24 STEPS=4500 WARM=4500x64 RANK="--rank-weight 0" bash reproduce.sh
+# (into another OUT) is the recipe that was the default until the fifteenth session, whose tables
+# are kept in docs/results-maps24.md.
 DEFAULT_TRAIN_MAPS=72
 TRAIN_MAPS=${TRAIN_MAPS:-$DEFAULT_TRAIN_MAPS}
 STEPS=${STEPS:-3000}
@@ -54,15 +57,28 @@ STEPS=${STEPS:-3000}
 # of the rollout rows' phase (README "Training"), by default train.py --rollout's own: the term at
 # the last horizon alone, at weight 0.3. The paper's rollout loss alone, the default until the
 # twenty-sixth session, whose Results are kept in docs/results-norank.md:
-#   RANK="--rank-weight 0" OUT=out/repro72 bash reproduce.sh
+#   RANK="--rank-weight 0" WARM=3000x64 OUT=out/repro72 bash reproduce.sh
 # the best 72-map recipe with Eq. 13 until the twenty-sixth session, at the 30-minute cap from
-# nothing (27:50 to 34:19 on the hosts seen), the term at every horizon on every other step:
-#   BATCH=32 STEPS=6000 RANK="--rank-weight 0.6 --rank-every 2 --no-rank-final" OUT=out/repro-stack bash reproduce.sh
-# and the next default's candidate (README Todo), a batch-16 warm start at the default's training time:
-#   BATCH=16 STEPS=8000 OUT=out/repro-bs16w8k bash reproduce.sh
+# nothing (27:50 to 34:19 on the hosts seen), the term at every horizon on every other step (WARM,
+# below: its rollout rows start from its single-step rows):
+#   BATCH=32 STEPS=6000 WARM=6000x32 RANK="--rank-weight 0.6 --rank-every 2 --no-rank-final" OUT=out/repro-stack bash reproduce.sh
 # (train.py DEFAULT_BATCH and DEFAULT_RANK_WEIGHT: the defaults, tested)
 DEFAULT_BATCH=64
 BATCH=${BATCH:-$DEFAULT_BATCH}
+# WARM: the rollout rows' single-step warm start, STEPSxBATCH, by default train.py --rollout's own
+# (DEFAULT_WARM_STEPS x DEFAULT_WARM_BATCH: 8000 x 16 since the forty-fifth session, tested). When it
+# equals the single-step rows' STEPSxBATCH, the rollout rows start from those rows' checkpoints
+# (--init, bit-identical to training the warm start again, tested); otherwise each trains its own
+# (`train.py --rollout --warm-steps W --warm-batch-size B`, ~10 min more a seed). The warm start
+# until the forty-fifth session was the single-step rows themselves, so the README's Results (a
+# pass made before it) are regenerated with
+#   WARM=3000x64 OUT=out/repro bash reproduce.sh
+DEFAULT_WARM=8000x16
+WARM=${WARM:-$DEFAULT_WARM}
+if [[ ! "$WARM" =~ ^[1-9][0-9]*x[1-9][0-9]*$ ]]; then
+  echo "error: WARM=\"$WARM\" must be STEPSxBATCH, the warm start's steps and batch (e.g. WARM=8000x16)" >&2
+  exit 1
+fi
 DEFAULT_RANK="--rank-weight 0.3 --rank-final"
 read -r -a RANK <<< "${RANK:-$DEFAULT_RANK}"
 # A RANK that turns the term on names its horizons, so that the knobs below say what was trained
@@ -90,6 +106,9 @@ knobs="BASE_STEPS=$BASE_STEPS PLAN_DENSE=$PLAN_DENSE SWEEP_SCENES=$SWEEP_SCENES"
 knobs="$knobs TRAIN_MAPS=$TRAIN_MAPS STEPS=$STEPS"
 # recorded only when not the default, so that the folders made before these knobs stay valid
 [[ "$BATCH" == "$DEFAULT_BATCH" ]] || knobs="$knobs BATCH=$BATCH"
+# recorded only when the rollout rows have their own warm start: every folder made before WARM
+# existed started them from its single-step rows
+[[ "$WARM" == "${STEPS}x$BATCH" ]] || knobs="$knobs WARM=$WARM"
 knobs="$knobs RANK=${RANK[*]}"
 if [[ -f "$OUT/knobs" ]]; then
   was=$(cat "$OUT/knobs")
@@ -133,11 +152,15 @@ done
 # Table 1 main rows and the SIGReg ablation, SEEDS seeds each, the whole test split.
 for seed in $(seq 0 $((SEEDS - 1))); do
   train "ad-e2e-jepa-s$seed" --max-steps "$STEPS" --batch-size "$BATCH" --seed "$seed"
-  # `train.py --rollout --warm-steps $STEPS --warm-batch-size $BATCH` = the single-step run above
-  # + 500 rollout steps; --init reuses that run instead of training its warm-start steps again
-  # (bit-identical, tested).
-  train "ad-e2e-jepa-rollout-s$seed" --rollout --init "$OUT/ad-e2e-jepa-s$seed/ckpt.pt" --max-steps 500 --lr 3e-4 \
-    --seed "$seed" "${RANK[@]}"
+  if [[ "$WARM" == "${STEPS}x$BATCH" ]]; then
+    # `train.py --rollout --warm-steps $STEPS --warm-batch-size $BATCH` = the single-step run above
+    # + 500 rollout steps; --init reuses that run instead of training its warm-start steps again
+    # (bit-identical, tested).
+    warm=(--init "$OUT/ad-e2e-jepa-s$seed/ckpt.pt" --max-steps 500 --lr 3e-4)
+  else
+    warm=(--warm-steps "${WARM%x*}" --warm-batch-size "${WARM#*x}")
+  fi
+  train "ad-e2e-jepa-rollout-s$seed" --rollout "${warm[@]}" --seed "$seed" "${RANK[@]}"
   train "ad-e2e-jepa-nosigreg-s$seed" --no-sigreg --max-steps 500 --eval-interval 250 --seed "$seed"
   for run in ad-e2e-jepa ad-e2e-jepa-rollout ad-e2e-jepa-nosigreg; do
     once "$OUT/$run-s$seed/plan_vocab256_test.json" python plan.py "${PLAN[@]}" --ckpt "$OUT/$run-s$seed/ckpt.pt" --vocab 256

@@ -2,10 +2,10 @@
 train.py -- train an action-conditioned JEPA world model on the toy driving logs.
 
   python train.py                    # AD-E2E-JEPA, single-step loss (Eq. 11)
-  python train.py --rollout          # single-step warm start, then the teacher-forcing and
-                                     # rollout losses (Eq. 12, App. Eqs. 15-23) + a ranking term
-                                     # over wrong futures at the last horizon (not in the paper;
-                                     # README Training: it plans better)
+  python train.py --rollout          # single-step warm start (8000 steps of batch 16), then the
+                                     # teacher-forcing and rollout losses (Eq. 12, App. Eqs. 15-23)
+                                     # + a ranking term over wrong futures at the last horizon (not
+                                     # in the paper; README Training: it plans better)
   python train.py --rollout --rank-weight 0  # the paper's rollout loss alone
   python train.py --rollout --no-rank-final  # the ranking term at every horizon (~1.5x the cost)
   python train.py --rollout --warm-steps 0   # the rollout loss from the first step
@@ -408,11 +408,19 @@ def plot_curves(history, path):
     im.save(path)
 
 
-# The single-step schedule's default length, which is also --rollout's warm start (README
-# "Training": chosen from the planning-vs-budget table; reproduce.sh's STEPS defaults to it).
+# The single-step schedule's default length (README "Training": chosen from the planning-vs-budget
+# table; reproduce.sh's STEPS defaults to it).
 DEFAULT_STEPS = 3000
 # The single-step default's batch, which is also the batch the peak LR is quoted at.
 DEFAULT_BATCH = 64
+# --rollout's single-step warm start: 8000 steps of batch 16 (peak LR 5e-4 by peak_lr below), since
+# the forty-fifth session; until then `python train.py`'s 3000 x 64. A batch-16 step costs about a
+# third of a batch-64 one on the 2-core CPUs measured, so the warm start takes the same time, and
+# over 3 seeds the rollout model it starts plans better (README "Training", "How the default was
+# chosen": EPDMS 64.9 vs 61.9, FDE 5.25 vs 5.94 m, hit@5 67.7 vs 63.0 % with --cost mahalanobis).
+# reproduce.sh's WARM defaults to it.
+DEFAULT_WARM_STEPS = 8000
+DEFAULT_WARM_BATCH = 16
 # The weight of the ranking term that --rollout adds by default (not in the paper; README
 # "Training", "How the default was chosen": the term at the last horizon alone, --rank-final,
 # gave 58.5 EPDMS, 6.42 m FDE and 55 % hit@5 over 3 seeds vs 57.5 / 6.81 / 51 % for the paper's
@@ -432,13 +440,14 @@ def parse_args(argv=None):
     ap.add_argument("--model", default="ad-e2e-jepa", help="ad-e2e-jepa | jepa-wm | dino-wm | lewm")
     ap.add_argument("--rollout", action="store_true", help="Eq. 12: teacher forcing over F windows + rollout losses")
     ap.add_argument("--warm-steps", type=int, default=None,
-                    help=f"with --rollout: single-step steps (the default's recipe: batch --warm-batch-size, peak LR "
-                         f"1e-3*sqrt(batch/64)) before the rollout phase; default {DEFAULT_STEPS}, 0 = rollout loss "
-                         f"from the first step (README Training)")
-    ap.add_argument("--warm-batch-size", type=int, default=DEFAULT_BATCH,
-                    help="with --rollout: the warm start's global batch (default 64, as `python train.py`); its "
-                         "peak LR follows it as sqrt(batch/64), so --warm-steps 6000 --warm-batch-size 32 is "
-                         "`python train.py --batch-size 32 --max-steps 6000` (README Training)")
+                    help=f"with --rollout: single-step steps (the single-step recipe at batch --warm-batch-size, "
+                         f"peak LR 1e-3*sqrt(batch/64)) before the rollout phase; default {DEFAULT_WARM_STEPS}, "
+                         f"0 = rollout loss from the first step (README Training)")
+    ap.add_argument("--warm-batch-size", type=int, default=None,
+                    help=f"with --rollout: the warm start's global batch (default {DEFAULT_WARM_BATCH}); its peak LR "
+                         "follows it as 1e-3*sqrt(batch/64), so --warm-steps 3000 --warm-batch-size 64 is "
+                         "`python train.py` (the warm start until the forty-fifth session) and --warm-steps 6000 "
+                         "--warm-batch-size 32 is `python train.py --batch-size 32 --max-steps 6000` (README Training)")
     ap.add_argument("--no-sigreg", action="store_true", help="ablation: lambda = 0")
     ap.add_argument("--counterfactual", action="store_true",
                     help="also train on the dataset's counterfactual windows (not in the paper; see README)")
@@ -578,11 +587,11 @@ if __name__ == "__main__":
         sys.exit(f"error: {args.rank_negatives - args.rank_hard} in-batch negatives (--rank-negatives minus "
                  f"--rank-hard) need a larger batch: they are other samples of each process's batch of "
                  f"{args.batch_size // world}; lower them, raise --batch-size, or turn the term off (--rank-weight 0)")
-    # The rollout recipe on a CPU budget: WARM_STEPS single-step steps (exactly `python train.py
-    # --batch-size B` with --warm-batch-size B, the default settings at B = 64), then a fresh
-    # optimizer and LR schedule for the rollout phase (--max-steps, --lr, --batch-size). Measured:
-    # in the same ~20 min it plans far better than the rollout loss from scratch (README
-    # Findings). --init (another run's weights) replaces it.
+    # The rollout recipe on a CPU budget: W single-step steps at batch B (exactly `python train.py
+    # --max-steps W --batch-size B` with --warm-steps W --warm-batch-size B; by default 8000 x 16),
+    # then a fresh optimizer and LR schedule for the rollout phase (--max-steps, --lr,
+    # --batch-size). Measured: in the same ~20 min it plans far better than the rollout loss from
+    # scratch (README Findings). --init (another run's weights) replaces it.
     if args.warm_steps is not None and args.warm_steps < 0:
         sys.exit(f"error: --warm-steps {args.warm_steps} must be >= 0")
     if args.warm_steps and not args.rollout:
@@ -590,10 +599,13 @@ if __name__ == "__main__":
     if args.warm_steps and args.init:
         sys.exit("error: --warm-steps and --init conflict: --init already starts from trained weights "
                  "(pass --warm-steps 0)")
-    if args.warm_batch_size != DEFAULT_BATCH and not (args.rollout and args.warm_steps != 0 and not args.init):
+    if args.warm_batch_size is not None and not (args.rollout and args.warm_steps != 0 and not args.init):
         sys.exit("error: --warm-batch-size is the batch of --rollout's single-step warm start, which this run "
                  "does not have (no --rollout, --warm-steps 0 or --init): drop it, or set --batch-size instead")
-    warm = 0 if (not args.rollout or args.init) else (DEFAULT_STEPS if args.warm_steps is None else args.warm_steps)
+    warm = 0 if (not args.rollout or args.init) else (DEFAULT_WARM_STEPS if args.warm_steps is None else args.warm_steps)
+    # The warm start's batch; a run without one records 64, the value every checkpoint made before
+    # the forty-fifth session holds (unused there), so that --resume still accepts those.
+    wb = (DEFAULT_WARM_BATCH if args.warm_batch_size is None else args.warm_batch_size) if warm else DEFAULT_BATCH
     cfg = dict(model=args.model, rollout=args.rollout, sigreg_weight=0.0 if args.no_sigreg else args.sigreg_weight,
                batch_size=args.batch_size,
                max_steps=args.max_steps or ((500 if warm else 1000) if args.rollout else DEFAULT_STEPS),
@@ -604,10 +616,9 @@ if __name__ == "__main__":
                rank_weight=args.rank_weight, rank_negatives=args.rank_negatives, rank_temp=args.rank_temp,
                rank_hard=args.rank_hard, rank_hard_yaw=args.rank_hard_yaw, rank_horizon=args.rank_horizon,
                rank_every=args.rank_every, rank_final=args.rank_final, mirror=args.mirror,
-               warm_batch_size=args.warm_batch_size)
-    # The warm-start phase's settings: `python train.py --batch-size B --max-steps warm`'s, the
-    # single-step default's at B = 64 (no-op when warm_steps = 0).
-    wb = args.warm_batch_size
+               warm_batch_size=wb)
+    # The warm-start phase's settings: `python train.py --batch-size B --max-steps warm`'s
+    # (no-op when warm_steps = 0).
     cfg_warm = dict(cfg, rollout=False, batch_size=wb, max_steps=warm, lr=peak_lr(wb), warmup_steps=100)
     # every phase's batch splits evenly over the processes, and SIGReg compares each group's batch
     # of samples with a Gaussian (sigreg.py): it needs at least 2 on every process, the rest 1
@@ -699,8 +710,13 @@ if __name__ == "__main__":
                     rank_horizon=F, rank_every=1, rank_final=False, mirror=0.0, warm_batch_size=DEFAULT_BATCH)
         for k, old in same.items():
             if ckpt["config"].get(k, old) != cfg[k]:
+                # two defaults that changed: name the flags that continue a run made under the old one
+                old_warm = (ckpt["config"].get("warm_steps"), ckpt["config"].get("warm_batch_size", DEFAULT_BATCH))
                 hint = (" (--rank-weight 0: the paper's rollout loss alone, --rollout's default until the "
-                        "ranking term became it)" if k == "rank_weight" and ckpt["config"].get(k, old) == 0 else "")
+                        "ranking term became it)" if k == "rank_weight" and ckpt["config"].get(k, old) == 0 else
+                        " (--warm-steps 3000 --warm-batch-size 64: --rollout's warm start until the forty-fifth "
+                        "session)" if k in ("warm_steps", "warm_batch_size") and old_warm == (3000, DEFAULT_BATCH)
+                        else "")
                 sys.exit(f"error: --resume with {k}={cfg[k]!r} but the checkpoint was made with {k}="
                          f"{ckpt['config'].get(k, old)!r}: use the same flags{hint}, or a new --name")
         if ckpt["data_hash"] != data_hash:

@@ -95,6 +95,20 @@ def test_the_rollout_rows_label_is_the_command_of_its_ranking_term():
         assert all(getattr(a, k) == cfg.get(k, v) for k, v in R.RANK_MISSING.items()), cfg
 
 
+def test_the_rollout_rows_label_names_its_own_warm_start():
+    # a run that trained its warm start says so, with flags where it is not train.py --rollout's
+    # default (which report.py keeps a copy of); one started from another run (--init) has none
+    import train
+    assert R.WARM_DEFAULT == (train.DEFAULT_WARM_STEPS, train.DEFAULT_WARM_BATCH)
+    assert R.warm_of({"warm_steps": 0, "init": "x/ckpt.pt", "warm_batch_size": 64}) == ("", "")
+    assert R.warm_of({}) == ("", "")                            # a config from before the warm start existed
+    flags, words = R.warm_of({"warm_steps": 8000, "warm_batch_size": 16})
+    assert flags == "" and words.startswith("a 8000 × 16 ")
+    flags, words = R.warm_of({"warm_steps": 3000, "warm_batch_size": 64})
+    a = train.parse_args(["--rollout"] + flags.split())
+    assert (a.warm_steps, a.warm_batch_size) == (3000, 64) and "3000 × 64" in words
+
+
 def test_the_speed_line_gives_the_paired_speedup_where_bench_timed_it(tmp_path):
     """bench.json as bench.py writes it: the rows' ratio always, the alternated pair's only where it ran
     (bench.json files written before the fortieth session have no pair)."""

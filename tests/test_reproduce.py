@@ -165,7 +165,7 @@ def test_batch_and_rank_knobs_change_the_main_rows_only(tmp_path):
     r, calls = run_script(tmp_path, tmp_path / "bare", RANK="--rank-weight 0.6")
     assert r.returncode != 0 and "add --rank-final" in r.stderr and calls == []
     rank = "--rank-weight 0.6 --rank-every 2 --no-rank-final"
-    r, calls = run_script(tmp_path, tmp_path / "stack", BATCH="32", STEPS="6000", RANK=rank)
+    r, calls = run_script(tmp_path, tmp_path / "stack", BATCH="32", STEPS="6000", WARM="6000x32", RANK=rank)
     assert r.returncode == 0, r.stderr
     train_calls = {flag(c, "--name"): c for c in calls if c[0] == "train.py"}
     single, rollout = train_calls["ad-e2e-jepa-s0"], train_calls["ad-e2e-jepa-rollout-s0"]
@@ -174,6 +174,35 @@ def test_batch_and_rank_knobs_change_the_main_rows_only(tmp_path):
     others = [c for n, c in train_calls.items() if n not in ("ad-e2e-jepa-s0", "ad-e2e-jepa-rollout-s0")]
     assert len(others) == 5 and not any("--rank-weight" in c or flag(c, "--batch-size") == "32" for c in others)
     assert (tmp_path / "stack" / "knobs").read_text().endswith(f"STEPS=6000 BATCH=32 RANK={rank}\n")
+
+
+def test_warm_knob_defaults_to_train_py_rollout_warm_start(tmp_path):
+    # WARM (the rollout rows' warm start) defaults to train.py --rollout's own, read from the code:
+    # the rollout rows then train it themselves (no --init), and the folder records it. A WARM equal
+    # to the single-step rows' STEPSxBATCH starts the rollout rows from those rows' checkpoints and
+    # is not recorded, which is how every folder made before the knob existed ran (the next tests).
+    import train
+    out = tmp_path / "repro"
+    r, calls = run_script(tmp_path, out, seeds=2)
+    assert r.returncode == 0, r.stderr
+    for seed in (0, 1):
+        rollout = next(c for c in calls if flag(c, "--name") == f"ad-e2e-jepa-rollout-s{seed}")
+        assert "--init" not in rollout and flag(rollout, "--seed") == str(seed)
+        a = train.parse_args(rollout[1:])
+        assert (a.warm_steps, a.warm_batch_size) == (train.DEFAULT_WARM_STEPS, train.DEFAULT_WARM_BATCH)
+        assert a.max_steps is None and a.lr is None                 # --rollout's own 500 steps at 3e-4
+    assert (train.DEFAULT_WARM_STEPS, train.DEFAULT_WARM_BATCH) == (8000, 16)     # the README's default
+    assert f" WARM={train.DEFAULT_WARM_STEPS}x{train.DEFAULT_WARM_BATCH} " in (out / "knobs").read_text()
+    r, calls = run_script(tmp_path, out, WARM="3000x64")          # another warm start: another folder
+    assert r.returncode != 0 and "WARM=8000x16" in r.stderr and calls == []
+    r, calls = run_script(tmp_path, tmp_path / "chain", WARM="3000x64")
+    assert r.returncode == 0, r.stderr
+    rollout = next(c for c in calls if flag(c, "--name") == "ad-e2e-jepa-rollout-s0")
+    assert flag(rollout, "--init").endswith("ad-e2e-jepa-s0/ckpt.pt") and "--warm-steps" not in rollout
+    assert "WARM=" not in (tmp_path / "chain" / "knobs").read_text()
+    for bad in ("8000", "8000x", "x16", "8000x16x2", "0x16"):
+        r, calls = run_script(tmp_path, tmp_path / "bad", WARM=bad)
+        assert r.returncode != 0 and "must be STEPSxBATCH" in r.stderr and calls == [], bad
 
 
 def test_a_folder_from_before_the_recipe_knobs_is_the_24_map_recipe(tmp_path):
@@ -185,7 +214,7 @@ def test_a_folder_from_before_the_recipe_knobs_is_the_24_map_recipe(tmp_path):
     (out / "knobs").write_text("BASE_STEPS=300 PLAN_DENSE=20 SWEEP_SCENES=25\n")
     r, calls = run_script(tmp_path, out)
     assert r.returncode != 0 and "TRAIN_MAPS=24 STEPS=4500 RANK=--rank-weight 0," in r.stderr and calls == []
-    r, calls = run_script(tmp_path, out, TRAIN_MAPS="24", STEPS="4500", RANK="--rank-weight 0")
+    r, calls = run_script(tmp_path, out, TRAIN_MAPS="24", STEPS="4500", WARM="4500x64", RANK="--rank-weight 0")
     assert r.returncode == 0, r.stderr
     assert calls[0][:3] == ["data.py", "--out", "data/toy-24"]
 
@@ -201,14 +230,16 @@ def test_a_folder_from_before_rank_was_recorded_is_the_papers_rollout_loss(tmp_p
     (out / "knobs").write_text(old + "\n")
     r, calls = run_script(tmp_path, out)
     assert r.returncode != 0 and "RANK=--rank-weight 0," in r.stderr and calls == []
-    r, calls = run_script(tmp_path, out, RANK="--rank-weight 0")
+    r, calls = run_script(tmp_path, out, WARM="3000x64", RANK="--rank-weight 0")
     assert r.returncode == 0, r.stderr
     rollout = next(c for c in calls if flag(c, "--name") == "ad-e2e-jepa-rollout-s0")
     assert flag(rollout, "--rank-weight") == "0"
     stack = tmp_path / "stack"
     stack.mkdir()
     (stack / "knobs").write_text(old.replace("3000", "6000") + " BATCH=32 RANK=--rank-weight 0.6 --rank-every 2\n")
-    r, calls = run_script(tmp_path, stack, BATCH="32", STEPS="6000", RANK="--rank-weight 0.6 --rank-every 2 --rank-final")
+    r, calls = run_script(tmp_path, stack, BATCH="32", STEPS="6000", WARM="6000x32",
+                          RANK="--rank-weight 0.6 --rank-every 2 --rank-final")
     assert r.returncode != 0 and "--no-rank-final, this run" in r.stderr and calls == []
-    r, calls = run_script(tmp_path, stack, BATCH="32", STEPS="6000", RANK="--rank-weight 0.6 --rank-every 2 --no-rank-final")
+    r, calls = run_script(tmp_path, stack, BATCH="32", STEPS="6000", WARM="6000x32",
+                          RANK="--rank-weight 0.6 --rank-every 2 --no-rank-final")
     assert r.returncode == 0, r.stderr

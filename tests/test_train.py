@@ -311,10 +311,10 @@ def test_warm_start_equals_init_chain_and_resumes(tiny_data, tmp_path, script_er
     a single-step run followed by a separate --rollout --init run; and a run interrupted twice,
     exactly at the phase boundary and then inside the rollout phase, resumes to the same losses
     and weights as the uninterrupted one (an interrupted run loses nothing but the time).
-    --warm-batch-size 16 (not the default 64): the warm start is then `python train.py
-    --batch-size 16`, its peak LR scaled to 1e-3 * sqrt(16/64) like that run's default."""
+    The default --warm-batch-size, 16 (not the single-step default 64): the warm start is then
+    `python train.py --batch-size 16`, its peak LR scaled to 1e-3 * sqrt(16/64) like that run's."""
     out = str(tmp_path)
-    both = ["--rollout", "--warm-steps", "3", "--max-steps", "4", "--warm-batch-size", "16"]
+    both = ["--rollout", "--warm-steps", "3", "--max-steps", "4"]
     # three independent chains of runs side by side: the uninterrupted run, the interrupted one up
     # to its second stop, and a single-step run with an --init run on top of it
     parallel(lambda: run_train(tiny_data, out, *both, "--name", "both"),
@@ -333,8 +333,10 @@ def test_warm_start_equals_init_chain_and_resumes(tiny_data, tmp_path, script_er
     assert "mirror" in script_error("train.py", "--data", tiny_data, "--out", out, "--batch-size", "8",
                                     "--warmup-steps", "2", *both, "--name", "cut", "--resume", "--mirror", "0.5")
     assert "warm_batch_size" in script_error("train.py", "--data", tiny_data, "--out", out, "--batch-size", "8",
-                                             "--warmup-steps", "2", *both[:-1], "32", "--name", "cut", "--resume")
+                                             "--warmup-steps", "2", *both, "--warm-batch-size", "32", "--name", "cut",
+                                             "--resume")
     a, b, c = history(out, "both"), history(out, "cut"), history(out, "chained")
+    assert a["config"]["warm_batch_size"] == 16 and history(out, "single")["config"]["batch_size"] == 16
     assert [x["phase"] for x in a["history"]] == ["warm"] * 3 + ["main"] * 4 and a["step"] == 7
     assert [x["loss"] for x in a["history"][3:]] == [x["loss"] for x in c["history"]]
     assert [x["loss"] for x in a["history"]] == [x["loss"] for x in b["history"]]
@@ -388,6 +390,13 @@ def test_init_starts_from_another_runs_weights(tiny_data, tiny_ckpt, tmp_path, s
     assert "add --rollout" in script_error("train.py", "--warm-steps", "5", "--data", tiny_data, "--out", out, "--name", "e")
     assert "--warm-batch-size is the batch" in script_error("train.py", "--warm-batch-size", "32", "--data", tiny_data,
                                                              "--out", out, "--name", "e")
+    # a run of the warm start until the forty-fifth session (3000 x 64), resumed without its flags:
+    # refused, naming the flags that continue it
+    run_train(tiny_data, out, "--rollout", "--warm-steps", "3000", "--warm-batch-size", "64", "--stop-at-step", "1",
+              "--name", "old")
+    msg = script_error("train.py", "--rollout", "--resume", "--data", tiny_data, "--out", out, "--name", "old",
+                       "--batch-size", "8", "--warmup-steps", "2")
+    assert "warm_steps=8000" in msg and "--warm-steps 3000 --warm-batch-size 64" in msg
 
 
 def test_init_on_other_data_keeps_the_init_action_statistics(tiny_ckpt, tmp_path, script_error, parallel):
