@@ -708,17 +708,18 @@ if __name__ == "__main__":
                               "init", "warm_steps"))
         same.update(rank_weight=0.0, rank_negatives=3, rank_hard=0, rank_hard_yaw=RANK_HARD_YAW, rank_temp=0.1,
                     rank_horizon=F, rank_every=1, rank_final=False, mirror=0.0, warm_batch_size=DEFAULT_BATCH)
-        for k, old in same.items():
-            if ckpt["config"].get(k, old) != cfg[k]:
-                # two defaults that changed: name the flags that continue a run made under the old one
-                old_warm = (ckpt["config"].get("warm_steps"), ckpt["config"].get("warm_batch_size", DEFAULT_BATCH))
-                hint = (" (--rank-weight 0: the paper's rollout loss alone, --rollout's default until the "
-                        "ranking term became it)" if k == "rank_weight" and ckpt["config"].get(k, old) == 0 else
-                        " (--warm-steps 3000 --warm-batch-size 64: --rollout's warm start until the forty-fifth "
-                        "session)" if k in ("warm_steps", "warm_batch_size") and old_warm == (3000, DEFAULT_BATCH)
-                        else "")
+        was = {k: ckpt["config"].get(k, old) for k, old in same.items()}
+        # defaults that changed: a checkpoint made under an old one is continued with these flags
+        old_defaults = ((dict(rank_weight=0.0), "--rank-weight 0: the paper's rollout loss alone, --rollout's "
+                         "default until the ranking term became it"),
+                        (dict(warm_steps=3000, warm_batch_size=DEFAULT_BATCH), "--warm-steps 3000 --warm-batch-size "
+                         "64: --rollout's warm start until the forty-fifth session"))
+        for k in same:
+            if was[k] != cfg[k]:
+                hint = "".join(f" ({flags})" for old, flags in old_defaults
+                               if k in old and all(was[j] == v for j, v in old.items()))
                 sys.exit(f"error: --resume with {k}={cfg[k]!r} but the checkpoint was made with {k}="
-                         f"{ckpt['config'].get(k, old)!r}: use the same flags{hint}, or a new --name")
+                         f"{was[k]!r}: use the same flags{hint}, or a new --name")
         if ckpt["data_hash"] != data_hash:
             sys.exit(f"error: checkpoint was trained on data {ckpt['data_hash']}, {args.data} is {data_hash}")
         mcfg = saved_mcfg(ckpt["model_config"], f"--resume {ckpt_path}")

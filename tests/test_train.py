@@ -397,6 +397,13 @@ def test_init_starts_from_another_runs_weights(tiny_data, tiny_ckpt, tmp_path, s
     msg = script_error("train.py", "--rollout", "--resume", "--data", tiny_data, "--out", out, "--name", "old",
                        "--batch-size", "8", "--warmup-steps", "2")
     assert "warm_steps=8000" in msg and "--warm-steps 3000 --warm-batch-size 64" in msg
+    # and one of the paper's rollout loss alone, --rollout's default until the ranking term (no warm start)
+    run_train(tiny_data, out, "--rollout", "--warm-steps", "0", "--rank-weight", "0", "--stop-at-step", "1",
+              "--name", "norank")
+    msg = script_error("train.py", "--rollout", "--warm-steps", "0", "--resume", "--data", tiny_data, "--out", out,
+                       "--name", "norank", "--batch-size", "8", "--warmup-steps", "2")
+    assert "rank_weight=0.3" in msg and "(--rank-weight 0: the paper's rollout loss alone" in msg
+    assert "--warm-steps 3000" not in msg
 
 
 def test_init_on_other_data_keeps_the_init_action_statistics(tiny_ckpt, tmp_path, script_error, parallel):
