@@ -36,7 +36,7 @@ from metrics import KEYS as SUB      # the EPDMS sub-metrics in Table 4's column
 # The main rows; {steps}, {warm} and {flags} are filled in from the run's own train.json
 # (reproduce.sh's STEPS, WARM and RANK knobs).
 MAIN = (("ad-e2e-jepa", "AD-E2E-JEPA (`train.py`: {steps} single-step steps)"),
-        ("ad-e2e-jepa-rollout", "+ rollout (`train.py --rollout{flags}`: {warm}+ {steps} rollout steps)"),
+        ("ad-e2e-jepa-rollout", "+ rollout (`train.py --rollout{flags}`: {warm}+ {steps} rollout steps of batch {batch})"),
         ("ad-e2e-jepa-nosigreg", "without SIGReg (`--no-sigreg`, {steps} steps)"))
 MATCHED = ("lewm", "dino-wm", "jepa-wm", "ad-e2e-jepa")
 # train.py --rollout's ranking-term settings by default (train.DEFAULT_RANK_WEIGHT and its flags'
@@ -45,8 +45,10 @@ MATCHED = ("lewm", "dino-wm", "jepa-wm", "ad-e2e-jepa")
 RANK_DEFAULTS = dict(rank_weight=0.3, rank_final=True, rank_horizon=8, rank_every=1, rank_negatives=3, rank_hard=0,
                      rank_hard_yaw=0.06, rank_temp=0.1)
 RANK_MISSING = dict(RANK_DEFAULTS, rank_weight=0.0, rank_final=False)
-# train.py --rollout's warm start by default (train.DEFAULT_WARM_STEPS x DEFAULT_WARM_BATCH, tested)
-WARM_DEFAULT = (8000, 16)
+# train.py --rollout's warm start and batch by default (train.DEFAULT_WARM_STEPS x DEFAULT_WARM_BATCH
+# and DEFAULT_ROLLOUT_BATCH, tested)
+WARM_DEFAULT = (12000, 16)
+ROLLOUT_BATCH_DEFAULT = 16
 
 
 def warm_of(config):
@@ -58,6 +60,13 @@ def warm_of(config):
         return "", ""
     flags = "" if (w, b) == WARM_DEFAULT else f" --warm-steps {w} --warm-batch-size {b}"
     return flags, f"a {w} × {b} single-step warm start "
+
+
+def batch_flag(config):
+    """' --batch-size B' for a --rollout run whose batch is not train.py --rollout's default (every
+    run before the forty-seventh session: 32), else ''."""
+    b = config["batch_size"]
+    return "" if b == ROLLOUT_BATCH_DEFAULT else f" --batch-size {b}"
 
 
 def rank_flags(config):
@@ -164,7 +173,8 @@ def report(out):
         t = load(os.path.join(out, f"{run}-s{seeds[0]}", "train.json"), missing)
         wflags, warm = warm_of(t["config"]) if t else ("", "")
         label = label.format(steps=t["config"]["max_steps"] if t else "?", warm=warm,
-                             flags=wflags + rank_flags(t["config"]) if t else "")
+                             batch=t["config"]["batch_size"] if t else "?",
+                             flags=wflags + batch_flag(t["config"]) + rank_flags(t["config"]) if t else "")
         main[run] = dict(label=label, seeds=len(plans), **{k: stats([p.get(k) for p in plans]) for k in keys})
         if ref is None:
             ref = plans[0]                       # reference rows: the same test scenes for every plan

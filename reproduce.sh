@@ -14,19 +14,19 @@
 #    (500 steps: the collapse claim 6 is about shows within them), SEEDS seeds each, planned on
 #    the whole test split.
 # Wall time on 2 CPU cores, the recipe of the README's Results (72 maps, 3000 + 500 steps, the
-# ranking term at the last horizon; WARM=3000x64), summed from the measured parts of its pass (README
-# "How these numbers were made"): the build ~6 min (generation and vocabulary 3.5, encoding the
-# frames once 2-3); matched rows 44 min (the three baselines' training dominates); the main rows
-# ~40 min a seed (training 21-23 min, three 660-scene plans 5.5-6 min each); the default on the
-# matched scenes 0.4 min; candidate sweep 11 min as six runs, ~5 by its
-# per-scene times as the one pass below; transfer 2.4 + 5 min a seed (random, pretrained
-# arm); bench 3.3 min (before its alternated timing, ~1 min more by the dense model's 13.6 s a
-# scene there; not re-timed). SEEDS=1: ~2 h; SEEDS=3: ~3.5 h. Those hosts had AMX: plan.py and bench.py
-# plan in bf16 there and in fp32 on a CPU without native bf16 (--dtype auto), whose plans then
-# differ from the Results within bf16's rounding noise; such a host (a Skylake Xeon) ran 2.5-3x
-# slower at everything. Today's default (WARM=8000x16) trains each seed's warm start on its own,
-# ~10 min more a seed (its 8000 steps of batch 16 took 584-605 s on an AMD EPYC host): ~4 h with
-# SEEDS=3 on those hosts (not run as one pass).
+# ranking term at the last horizon; WARM=3000x64 RBATCH=32), summed from the measured parts of its
+# pass (README "How these numbers were made"): the build ~6 min (generation and vocabulary 3.5,
+# encoding the frames once 2-3); matched rows 44 min (the three baselines' training dominates); the
+# main rows ~40 min a seed (training 21-23 min, three 660-scene plans 5.5-6 min each); the default
+# on the matched scenes 0.4 min; candidate sweep 11 min as six runs, ~5 by its per-scene times as
+# the one pass below; transfer 2.4 + 5 min a seed (random, pretrained arm); bench 3.3 min (before
+# its alternated timing, ~1 min more by the dense model's 13.6 s a scene there; not re-timed).
+# SEEDS=1: ~2 h; SEEDS=3: ~3.5 h. Those hosts had AMX: plan.py and bench.py plan in bf16 there and
+# in fp32 on a CPU without native bf16 (--dtype auto), whose plans then differ from the Results
+# within bf16's rounding noise; such a host (a Skylake Xeon) ran 2.5-3x slower at everything.
+# Today's defaults (WARM=12000x16, RBATCH=16) train each seed's warm start on its own: a rollout row
+# is `train.py --rollout`, 22:50 with the data built on a Zen 5 EPYC host, where the --init chain's
+# rollout rows took ~15 min: ~4 h with SEEDS=3 (not run as one pass).
 #
 # Resumable: the ~3.5 h of SEEDS=3 rarely fit one sitting, so rerunning the script after an
 # interruption (Ctrl-C, a crash, a closed laptop) picks up where it stopped. A step whose output
@@ -45,7 +45,7 @@ OUT=${OUT:-out/repro}
 # The training recipe: TRAIN_MAPS training maps (data.py --train-maps) and STEPS single-step steps
 # (train.py --max-steps; the rollout rows add 500 after their warm start, WARM below). The defaults
 # are data.py's and train.py's defaults (72 and 3000, tested), the recipe of the README's Results.
-#   TRAIN_MAPS=24 STEPS=4500 WARM=4500x64 RANK="--rank-weight 0" bash reproduce.sh
+#   TRAIN_MAPS=24 STEPS=4500 WARM=4500x64 RBATCH=32 RANK="--rank-weight 0" bash reproduce.sh
 # (into another OUT) is the recipe that was the default until the fifteenth session, whose tables
 # are kept in docs/results-maps24.md.
 DEFAULT_TRAIN_MAPS=72
@@ -57,26 +57,36 @@ STEPS=${STEPS:-3000}
 # of the rollout rows' phase (README "Training"), by default train.py --rollout's own: the term at
 # the last horizon alone, at weight 0.3. The paper's rollout loss alone, the default until the
 # twenty-sixth session, whose Results are kept in docs/results-norank.md:
-#   RANK="--rank-weight 0" WARM=3000x64 OUT=out/repro72 bash reproduce.sh
+#   RANK="--rank-weight 0" WARM=3000x64 RBATCH=32 OUT=out/repro72 bash reproduce.sh
 # the best 72-map recipe with Eq. 13 until the twenty-sixth session, at the 30-minute cap from
 # nothing (27:50 to 34:19 on the hosts seen), the term at every horizon on every other step (WARM,
 # below: its rollout rows start from its single-step rows):
-#   BATCH=32 STEPS=6000 WARM=6000x32 RANK="--rank-weight 0.6 --rank-every 2 --no-rank-final" OUT=out/repro-stack bash reproduce.sh
+#   BATCH=32 STEPS=6000 WARM=6000x32 RBATCH=32 RANK="--rank-weight 0.6 --rank-every 2 --no-rank-final" OUT=out/repro-stack bash reproduce.sh
 # (train.py DEFAULT_BATCH and DEFAULT_RANK_WEIGHT: the defaults, tested)
 DEFAULT_BATCH=64
 BATCH=${BATCH:-$DEFAULT_BATCH}
 # WARM: the rollout rows' single-step warm start, STEPSxBATCH, by default train.py --rollout's own
-# (DEFAULT_WARM_STEPS x DEFAULT_WARM_BATCH: 8000 x 16 since the forty-fifth session, tested). When it
-# equals the single-step rows' STEPSxBATCH, the rollout rows start from those rows' checkpoints
-# (--init, bit-identical to training the warm start again, tested); otherwise each trains its own
-# (`train.py --rollout --warm-steps W --warm-batch-size B`, ~10 min more a seed). The warm start
-# until the forty-fifth session was the single-step rows themselves, so the README's Results (a
-# pass made before it) are regenerated with
-#   WARM=3000x64 OUT=out/repro bash reproduce.sh
-DEFAULT_WARM=8000x16
+# (DEFAULT_WARM_STEPS x DEFAULT_WARM_BATCH: 12000 x 16 since the forty-seventh session, 8000 x 16 in
+# the forty-fifth and forty-sixth, tested). When it equals the single-step rows' STEPSxBATCH, the
+# rollout rows start from those rows' checkpoints (--init, bit-identical to training the warm start
+# again, tested); otherwise each trains its own (`train.py --rollout --warm-steps W
+# --warm-batch-size B`). The warm start until the forty-fifth session was the single-step rows
+# themselves, so the README's Results (a pass made before it) are regenerated with
+#   WARM=3000x64 RBATCH=32 OUT=out/repro bash reproduce.sh
+DEFAULT_WARM=12000x16
 WARM=${WARM:-$DEFAULT_WARM}
 if [[ ! "$WARM" =~ ^[1-9][0-9]*x[1-9][0-9]*$ ]]; then
-  echo "error: WARM=\"$WARM\" must be STEPSxBATCH, the warm start's steps and batch (e.g. WARM=8000x16)" >&2
+  echo "error: WARM=\"$WARM\" must be STEPSxBATCH, the warm start's steps and batch (e.g. WARM=12000x16)" >&2
+  exit 1
+fi
+# RBATCH: the rollout rows' batch in their rollout phase (train.py --rollout --batch-size), by default
+# train.py --rollout's own (DEFAULT_ROLLOUT_BATCH: 16 since the forty-seventh session, tested). Every
+# folder made before then ran 32, so it is recorded only when it is not 32, and the recipes above,
+# all older, name RBATCH=32.
+DEFAULT_RBATCH=16
+RBATCH=${RBATCH:-$DEFAULT_RBATCH}
+if [[ ! "$RBATCH" =~ ^[1-9][0-9]*$ ]]; then
+  echo "error: RBATCH=\"$RBATCH\" must be a positive integer, the rollout rows' batch (e.g. RBATCH=16)" >&2
   exit 1
 fi
 DEFAULT_RANK="--rank-weight 0.3 --rank-final"
@@ -109,6 +119,7 @@ knobs="$knobs TRAIN_MAPS=$TRAIN_MAPS STEPS=$STEPS"
 # recorded only when the rollout rows have their own warm start: every folder made before WARM
 # existed started them from its single-step rows
 [[ "$WARM" == "${STEPS}x$BATCH" ]] || knobs="$knobs WARM=$WARM"
+[[ "$RBATCH" == 32 ]] || knobs="$knobs RBATCH=$RBATCH"
 knobs="$knobs RANK=${RANK[*]}"
 if [[ -f "$OUT/knobs" ]]; then
   was=$(cat "$OUT/knobs")
@@ -160,7 +171,7 @@ for seed in $(seq 0 $((SEEDS - 1))); do
   else
     warm=(--warm-steps "${WARM%x*}" --warm-batch-size "${WARM#*x}")
   fi
-  train "ad-e2e-jepa-rollout-s$seed" --rollout "${warm[@]}" --seed "$seed" "${RANK[@]}"
+  train "ad-e2e-jepa-rollout-s$seed" --rollout "${warm[@]}" --batch-size "$RBATCH" --seed "$seed" "${RANK[@]}"
   train "ad-e2e-jepa-nosigreg-s$seed" --no-sigreg --max-steps 500 --eval-interval 250 --seed "$seed"
   for run in ad-e2e-jepa ad-e2e-jepa-rollout ad-e2e-jepa-nosigreg; do
     once "$OUT/$run-s$seed/plan_vocab256_test.json" python plan.py "${PLAN[@]}" --ckpt "$OUT/$run-s$seed/ckpt.pt" --vocab 256

@@ -2,8 +2,8 @@
 train.py -- train an action-conditioned JEPA world model on the toy driving logs.
 
   python train.py                    # AD-E2E-JEPA, single-step loss (Eq. 11)
-  python train.py --rollout          # single-step warm start (8000 steps of batch 16), then the
-                                     # teacher-forcing and rollout losses (Eq. 12, App. Eqs. 15-23)
+  python train.py --rollout          # single-step warm start (12000 steps of batch 16), then 500 of
+                                     # the teacher-forcing and rollout losses (Eq. 12, App. Eqs. 15-23)
                                      # + a ranking term over wrong futures at the last horizon (not
                                      # in the paper; README Training: it plans better)
   python train.py --rollout --rank-weight 0  # the paper's rollout loss alone
@@ -413,14 +413,21 @@ def plot_curves(history, path):
 DEFAULT_STEPS = 3000
 # The single-step default's batch, which is also the batch the peak LR is quoted at.
 DEFAULT_BATCH = 64
-# --rollout's single-step warm start: 8000 steps of batch 16 (peak LR 5e-4 by peak_lr below), since
-# the forty-fifth session; until then `python train.py`'s 3000 x 64. A batch-16 step costs about a
-# third of a batch-64 one on the 2-core CPUs measured, so the warm start takes the same time, and
-# over 3 seeds the rollout model it starts plans better (README "Training", "How the default was
-# chosen": EPDMS 64.9 vs 61.9, FDE 5.25 vs 5.94 m, hit@5 67.7 vs 63.0 % with --cost mahalanobis).
-# reproduce.sh's WARM defaults to it.
-DEFAULT_WARM_STEPS = 8000
+# --rollout's single-step warm start: 12000 steps of batch 16 (peak LR 5e-4 by peak_lr below), since
+# the forty-seventh session; 8000 x 16 in the forty-fifth and forty-sixth, and until then `python
+# train.py`'s 3000 x 64. A batch-16 step costs about a third of a batch-64 one on the 2-core CPUs
+# measured, and the rollout phase at batch 16 (DEFAULT_ROLLOUT_BATCH) pays for the extra 4000 steps.
+# Over 3 seeds it plans better than 8000 x 16 with a batch-32 rollout phase, in less time (README
+# "Training", "How the default was chosen"). reproduce.sh's WARM defaults to it.
+DEFAULT_WARM_STEPS = 12000
 DEFAULT_WARM_BATCH = 16
+# --rollout's batch after a warm start or --init (the rollout phase's; a rollout sample costs ~8x a
+# single-step one): 16 since the forty-seventh session, 32 until then. Halving it takes its 500
+# steps from ~900 s to ~400 s for a small loss in planning, which the 4000 more warm-start steps it
+# pays for more than make up (README "Training"). reproduce.sh's RBATCH defaults to it. The
+# rollout loss from the first step (--warm-steps 0, the paper's schedule) keeps 1000 x 32.
+DEFAULT_ROLLOUT_BATCH = 16
+SCRATCH_ROLLOUT_BATCH = 32
 # The weight of the ranking term that --rollout adds by default (not in the paper; README
 # "Training", "How the default was chosen": the term at the last horizon alone, --rank-final,
 # gave 58.5 EPDMS, 6.42 m FDE and 55 % hit@5 over 3 seeds vs 57.5 / 6.81 / 51 % for the paper's
@@ -433,6 +440,15 @@ def peak_lr(batch):
     scaling). One function for the single-step run and --rollout's warm start, so that the warm
     start at --warm-batch-size B is `python train.py --batch-size B` by construction."""
     return 1e-3 * math.sqrt(batch / DEFAULT_BATCH)
+
+
+def default_batch(rollout, warm_steps, init):
+    """--batch-size's default: the single-step recipe's 64; --rollout's 16 for its rollout phase after a
+    warm start (warm_steps None, its default, or > 0) or another run's weights (init), and 32 for
+    the rollout loss from the first step (--warm-steps 0 without --init)."""
+    if not rollout:
+        return DEFAULT_BATCH
+    return SCRATCH_ROLLOUT_BATCH if warm_steps == 0 and not init else DEFAULT_ROLLOUT_BATCH
 
 
 def parse_args(argv=None):
@@ -469,7 +485,8 @@ def parse_args(argv=None):
                     help=f"optimizer steps (default {DEFAULT_STEPS}; --rollout: 500 after the warm start, 1000 with "
                          "--warm-steps 0; see the README's planning-vs-budget table)")
     ap.add_argument("--batch-size", type=int, default=None,
-                    help="global batch, split across DDP ranks (default 64, rollout 32)")
+                    help=f"global batch, split across DDP ranks (default {DEFAULT_BATCH}; --rollout {DEFAULT_ROLLOUT_BATCH}, "
+                         f"{SCRATCH_ROLLOUT_BATCH} with --warm-steps 0)")
     ap.add_argument("--lr", type=float, default=None, help="peak LR (default 1e-3 * sqrt(batch/64))")
     ap.add_argument("--warmup-steps", type=int, default=100)
     ap.add_argument("--weight-decay", type=float, default=0.05)
@@ -581,14 +598,14 @@ if __name__ == "__main__":
                  "(N of the --rank-negatives) or drop the flag")
     if not 0.0 <= args.mirror <= 1.0:
         sys.exit(f"error: --mirror {args.mirror} is the fraction of mirrored training samples: give 0..1")
-    if args.batch_size is None:                 # a rollout sample costs ~8x a single-step one
-        args.batch_size = 32 if args.rollout else DEFAULT_BATCH
+    if args.batch_size is None:
+        args.batch_size = default_batch(args.rollout, args.warm_steps, args.init)
     if args.rank_weight > 0 and args.rank_negatives - args.rank_hard >= args.batch_size // world:
         sys.exit(f"error: {args.rank_negatives - args.rank_hard} in-batch negatives (--rank-negatives minus "
                  f"--rank-hard) need a larger batch: they are other samples of each process's batch of "
                  f"{args.batch_size // world}; lower them, raise --batch-size, or turn the term off (--rank-weight 0)")
     # The rollout recipe on a CPU budget: W single-step steps at batch B (exactly `python train.py
-    # --max-steps W --batch-size B` with --warm-steps W --warm-batch-size B; by default 8000 x 16),
+    # --max-steps W --batch-size B` with --warm-steps W --warm-batch-size B; by default 12000 x 16),
     # then a fresh optimizer and LR schedule for the rollout phase (--max-steps, --lr,
     # --batch-size). Measured: in the same ~20 min it plans far better than the rollout loss from
     # scratch (README Findings). --init (another run's weights) replaces it.
@@ -713,13 +730,19 @@ if __name__ == "__main__":
         old_defaults = ((dict(rank_weight=0.0), "--rank-weight 0: the paper's rollout loss alone, --rollout's "
                          "default until the ranking term became it"),
                         (dict(warm_steps=3000, warm_batch_size=DEFAULT_BATCH), "--warm-steps 3000 --warm-batch-size "
-                         "64: --rollout's warm start until the forty-fifth session"))
-        for k in same:
-            if was[k] != cfg[k]:
-                hint = "".join(f" ({flags})" for old, flags in old_defaults
-                               if k in old and all(was[j] == v for j, v in old.items()))
-                sys.exit(f"error: --resume with {k}={cfg[k]!r} but the checkpoint was made with {k}="
-                         f"{was[k]!r}: use the same flags{hint}, or a new --name")
+                         "64: --rollout's warm start until the forty-fifth session"),
+                        (dict(warm_steps=8000, warm_batch_size=16), "--warm-steps 8000: --rollout's warm start in "
+                         "the forty-fifth and forty-sixth sessions"),
+                        (dict(rollout=True, batch_size=32), "--batch-size 32: --rollout's batch until the "
+                         "forty-seventh session"))
+        # every setting that differs at once, so one message names all the flags a run needs
+        diff = [k for k in same if was[k] != cfg[k]]
+        if diff:
+            hint = "".join(f" ({flags})" for old, flags in old_defaults
+                           if set(old) & set(diff) and all(was[j] == v for j, v in old.items()))
+            sys.exit(f"error: --resume with {', '.join(f'{k}={cfg[k]!r}' for k in diff)} but the checkpoint was "
+                     f"made with {', '.join(f'{k}={was[k]!r}' for k in diff)}: use the same flags{hint}, or a new "
+                     f"--name")
         if ckpt["data_hash"] != data_hash:
             sys.exit(f"error: checkpoint was trained on data {ckpt['data_hash']}, {args.data} is {data_hash}")
         mcfg = saved_mcfg(ckpt["model_config"], f"--resume {ckpt_path}")

@@ -30,7 +30,7 @@ def test_main_rows_are_mean_and_std_over_seeds_and_sweep_is_ordered_by_n(tmp_pat
     write(f"{out}/ad-e2e-jepa-rollout-s0/plan_vocab256_test.json", fake_plan(70.0))
     write(f"{out}/ad-e2e-jepa-rollout-s0/train.json", {"final": {"step": 321, "val_loss": 0.5, "eff_rank": 30.0, "dim": 32},
                                                              "config": {"max_steps": 321, "rank_weight": 0.3,
-                                                                        "rank_final": True}})
+                                                                        "rank_final": True, "batch_size": 32}})
     for n in (2048, 256, 1024):                       # glob order is not numeric order
         write(f"{out}/ad-e2e-jepa-rollout-sweep-s0/plan_vocab{n}_test.json", fake_plan(n / 100, vocab=n, scenes=25))
     write(f"{out}/ad-e2e-jepa-sweep-s0/plan_vocab512_test.json", fake_plan(7.0, vocab=512, scenes=25))
@@ -40,7 +40,7 @@ def test_main_rows_are_mean_and_std_over_seeds_and_sweep_is_ordered_by_n(tmp_pat
     assert f"{np.mean([50, 60, 61]):.1f} ± {np.std([50, 60, 61]):.1f}" in md
     assert res["table1"]["ad-e2e-jepa-rollout"]["epdms"] == [70.0, 0.0, 1]
     # the labels name the steps each row's own train.json records; a row without one says so
-    assert "| + rollout (`train.py --rollout`: + 321 rollout steps) | 1 | 70.0 |" in md
+    assert "| + rollout (`train.py --rollout --batch-size 32`: + 321 rollout steps of batch 32) | 1 | 70.0 |" in md
     assert "| AD-E2E-JEPA (`train.py`: ? single-step steps) | 3 |" in md
     assert any(p.endswith("ad-e2e-jepa-s0/train.json") for p in res["missing"])
     assert list(res["sweep"]) == [256, 1024, 2048]
@@ -100,10 +100,13 @@ def test_the_rollout_rows_label_names_its_own_warm_start():
     # default (which report.py keeps a copy of); one started from another run (--init) has none
     import train
     assert R.WARM_DEFAULT == (train.DEFAULT_WARM_STEPS, train.DEFAULT_WARM_BATCH)
+    assert R.ROLLOUT_BATCH_DEFAULT == train.DEFAULT_ROLLOUT_BATCH
+    assert R.batch_flag({"batch_size": train.DEFAULT_ROLLOUT_BATCH}) == ""
+    assert train.parse_args(["--rollout"] + R.batch_flag({"batch_size": 32}).split()).batch_size == 32
     assert R.warm_of({"warm_steps": 0, "init": "x/ckpt.pt", "warm_batch_size": 64}) == ("", "")
     assert R.warm_of({}) == ("", "")                            # a config from before the warm start existed
-    flags, words = R.warm_of({"warm_steps": 8000, "warm_batch_size": 16})
-    assert flags == "" and words.startswith("a 8000 × 16 ")
+    flags, words = R.warm_of({"warm_steps": 12000, "warm_batch_size": 16})
+    assert flags == "" and words.startswith("a 12000 × 16 ")
     flags, words = R.warm_of({"warm_steps": 3000, "warm_batch_size": 64})
     a = train.parse_args(["--rollout"] + flags.split())
     assert (a.warm_steps, a.warm_batch_size) == (3000, 64) and "3000 × 64" in words

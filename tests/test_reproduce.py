@@ -165,20 +165,22 @@ def test_batch_and_rank_knobs_change_the_main_rows_only(tmp_path):
     r, calls = run_script(tmp_path, tmp_path / "bare", RANK="--rank-weight 0.6")
     assert r.returncode != 0 and "add --rank-final" in r.stderr and calls == []
     rank = "--rank-weight 0.6 --rank-every 2 --no-rank-final"
-    r, calls = run_script(tmp_path, tmp_path / "stack", BATCH="32", STEPS="6000", WARM="6000x32", RANK=rank)
+    r, calls = run_script(tmp_path, tmp_path / "stack", BATCH="32", STEPS="6000", WARM="6000x32", RBATCH="32", RANK=rank)
     assert r.returncode == 0, r.stderr
     train_calls = {flag(c, "--name"): c for c in calls if c[0] == "train.py"}
     single, rollout = train_calls["ad-e2e-jepa-s0"], train_calls["ad-e2e-jepa-rollout-s0"]
     assert (flag(single, "--batch-size"), flag(single, "--max-steps")) == ("32", "6000")
     assert f"--seed 0 {rank} " in " ".join(rollout) and flag(rollout, "--init").endswith("ad-e2e-jepa-s0/ckpt.pt")
     others = [c for n, c in train_calls.items() if n not in ("ad-e2e-jepa-s0", "ad-e2e-jepa-rollout-s0")]
+    assert flag(rollout, "--batch-size") == "32"
     assert len(others) == 5 and not any("--rank-weight" in c or flag(c, "--batch-size") == "32" for c in others)
     assert (tmp_path / "stack" / "knobs").read_text().endswith(f"STEPS=6000 BATCH=32 RANK={rank}\n")
 
 
 def test_warm_knob_defaults_to_train_py_rollout_warm_start(tmp_path):
-    # WARM (the rollout rows' warm start) defaults to train.py --rollout's own, read from the code:
-    # the rollout rows then train it themselves (no --init), and the folder records it. A WARM equal
+    # WARM (the rollout rows' warm start) and RBATCH (their rollout phase's batch) default to
+    # train.py --rollout's own, read from the code: the rollout rows then train their warm start
+    # themselves (no --init), and the folder records both. A WARM equal
     # to the single-step rows' STEPSxBATCH starts the rollout rows from those rows' checkpoints and
     # is not recorded, which is how every folder made before the knob existed ran (the next tests).
     import train
@@ -191,18 +193,29 @@ def test_warm_knob_defaults_to_train_py_rollout_warm_start(tmp_path):
         a = train.parse_args(rollout[1:])
         assert (a.warm_steps, a.warm_batch_size) == (train.DEFAULT_WARM_STEPS, train.DEFAULT_WARM_BATCH)
         assert a.max_steps is None and a.lr is None                 # --rollout's own 500 steps at 3e-4
-    assert (train.DEFAULT_WARM_STEPS, train.DEFAULT_WARM_BATCH) == (8000, 16)     # the README's default
-    assert f" WARM={train.DEFAULT_WARM_STEPS}x{train.DEFAULT_WARM_BATCH} " in (out / "knobs").read_text()
+        assert a.batch_size == train.DEFAULT_ROLLOUT_BATCH           # RBATCH: --rollout's own batch
+    assert (train.DEFAULT_WARM_STEPS, train.DEFAULT_WARM_BATCH) == (12000, 16)     # the README's default
+    knobs = (out / "knobs").read_text()
+    assert f" WARM={train.DEFAULT_WARM_STEPS}x{train.DEFAULT_WARM_BATCH} RBATCH={train.DEFAULT_ROLLOUT_BATCH} " in knobs
     r, calls = run_script(tmp_path, out, WARM="3000x64")          # another warm start: another folder
-    assert r.returncode != 0 and "WARM=8000x16" in r.stderr and calls == []
-    r, calls = run_script(tmp_path, tmp_path / "chain", WARM="3000x64")
+    assert r.returncode != 0 and "WARM=12000x16" in r.stderr and calls == []
+    r, calls = run_script(tmp_path, out, RBATCH="32")             # another rollout batch: another folder
+    assert r.returncode != 0 and "RBATCH=16" in r.stderr and calls == []
+    # the README's Results: the --init chain at the rollout batch of every folder made before RBATCH
+    # (32), neither recorded
+    r, calls = run_script(tmp_path, tmp_path / "chain", WARM="3000x64", RBATCH="32")
     assert r.returncode == 0, r.stderr
     rollout = next(c for c in calls if flag(c, "--name") == "ad-e2e-jepa-rollout-s0")
     assert flag(rollout, "--init").endswith("ad-e2e-jepa-s0/ckpt.pt") and "--warm-steps" not in rollout
+    assert flag(rollout, "--batch-size") == "32"
     assert "WARM=" not in (tmp_path / "chain" / "knobs").read_text()
+    assert "RBATCH=" not in (tmp_path / "chain" / "knobs").read_text()
     for bad in ("8000", "8000x", "x16", "8000x16x2", "0x16"):
         r, calls = run_script(tmp_path, tmp_path / "bad", WARM=bad)
         assert r.returncode != 0 and "must be STEPSxBATCH" in r.stderr and calls == [], bad
+    for bad in ("0", "16x", "-1", "a"):
+        r, calls = run_script(tmp_path, tmp_path / "bad", RBATCH=bad)
+        assert r.returncode != 0 and "RBATCH" in r.stderr and "positive integer" in r.stderr and calls == [], bad
 
 
 def test_a_folder_from_before_the_recipe_knobs_is_the_24_map_recipe(tmp_path):
@@ -214,7 +227,7 @@ def test_a_folder_from_before_the_recipe_knobs_is_the_24_map_recipe(tmp_path):
     (out / "knobs").write_text("BASE_STEPS=300 PLAN_DENSE=20 SWEEP_SCENES=25\n")
     r, calls = run_script(tmp_path, out)
     assert r.returncode != 0 and "TRAIN_MAPS=24 STEPS=4500 RANK=--rank-weight 0," in r.stderr and calls == []
-    r, calls = run_script(tmp_path, out, TRAIN_MAPS="24", STEPS="4500", WARM="4500x64", RANK="--rank-weight 0")
+    r, calls = run_script(tmp_path, out, TRAIN_MAPS="24", STEPS="4500", WARM="4500x64", RBATCH="32", RANK="--rank-weight 0")
     assert r.returncode == 0, r.stderr
     assert calls[0][:3] == ["data.py", "--out", "data/toy-24"]
 
@@ -230,16 +243,16 @@ def test_a_folder_from_before_rank_was_recorded_is_the_papers_rollout_loss(tmp_p
     (out / "knobs").write_text(old + "\n")
     r, calls = run_script(tmp_path, out)
     assert r.returncode != 0 and "RANK=--rank-weight 0," in r.stderr and calls == []
-    r, calls = run_script(tmp_path, out, WARM="3000x64", RANK="--rank-weight 0")
+    r, calls = run_script(tmp_path, out, WARM="3000x64", RBATCH="32", RANK="--rank-weight 0")
     assert r.returncode == 0, r.stderr
     rollout = next(c for c in calls if flag(c, "--name") == "ad-e2e-jepa-rollout-s0")
     assert flag(rollout, "--rank-weight") == "0"
     stack = tmp_path / "stack"
     stack.mkdir()
     (stack / "knobs").write_text(old.replace("3000", "6000") + " BATCH=32 RANK=--rank-weight 0.6 --rank-every 2\n")
-    r, calls = run_script(tmp_path, stack, BATCH="32", STEPS="6000", WARM="6000x32",
+    r, calls = run_script(tmp_path, stack, BATCH="32", STEPS="6000", WARM="6000x32", RBATCH="32",
                           RANK="--rank-weight 0.6 --rank-every 2 --rank-final")
     assert r.returncode != 0 and "--no-rank-final, this run" in r.stderr and calls == []
-    r, calls = run_script(tmp_path, stack, BATCH="32", STEPS="6000", WARM="6000x32",
+    r, calls = run_script(tmp_path, stack, BATCH="32", STEPS="6000", WARM="6000x32", RBATCH="32",
                           RANK="--rank-weight 0.6 --rank-every 2 --no-rank-final")
     assert r.returncode == 0, r.stderr

@@ -396,7 +396,20 @@ def test_init_starts_from_another_runs_weights(tiny_data, tiny_ckpt, tmp_path, s
               "--name", "old")
     msg = script_error("train.py", "--rollout", "--resume", "--data", tiny_data, "--out", out, "--name", "old",
                        "--batch-size", "8", "--warmup-steps", "2")
-    assert "warm_steps=8000" in msg and "--warm-steps 3000 --warm-batch-size 64" in msg
+    assert f"warm_steps={TR.DEFAULT_WARM_STEPS}" in msg and "--warm-steps 3000 --warm-batch-size 64" in msg
+    # one of the forty-fifth and forty-sixth sessions' default (8000 x 16, then batch 32): one message
+    # names both settings that changed since, and both flags
+    run_train(tiny_data, out, "--rollout", "--warm-steps", "8000", "--batch-size", "32", "--stop-at-step", "1",
+              "--name", "old2")
+    msg = script_error("train.py", "--rollout", "--resume", "--data", tiny_data, "--out", out, "--name", "old2",
+                       "--warmup-steps", "2")
+    assert (TR.DEFAULT_WARM_STEPS, TR.DEFAULT_ROLLOUT_BATCH) == (12000, 16)           # the README's default
+    # --batch-size's defaults: 64 single-step, 16 for a rollout phase after trained weights (a warm
+    # start or --init), 32 for the rollout loss from the first step
+    assert [TR.default_batch(r, w, i) for r, w, i in ((False, None, None), (True, None, None), (True, 5, None),
+                                                      (True, 0, "x/ckpt.pt"), (True, 0, None))] == [64, 16, 16, 16, 32]
+    assert "batch_size=16, warm_steps=12000 but" in msg and "batch_size=32, warm_steps=8000:" in msg
+    assert "(--warm-steps 8000: " in msg and "(--batch-size 32: " in msg
     # and one of the paper's rollout loss alone, --rollout's default until the ranking term (no warm start)
     run_train(tiny_data, out, "--rollout", "--warm-steps", "0", "--rank-weight", "0", "--stop-at-step", "1",
               "--name", "norank")
