@@ -25,8 +25,9 @@
 # in fp32 on a CPU without native bf16 (--dtype auto), whose plans then differ from the Results
 # within bf16's rounding noise; such a host (a Skylake Xeon) ran 2.5-3x slower at everything.
 # Today's defaults (WARM=12000x16, RBATCH=16) train each seed's warm start on its own: a rollout row
-# is `train.py --rollout`, 22:50 with the data built on a Zen 5 EPYC host, where the --init chain's
-# rollout rows took ~15 min: ~4 h with SEEDS=3 (not run as one pass).
+# is `train.py --rollout`, 20-23 min of training on a Zen 5 EPYC host, where the --init chain's
+# rollout phase (500 x 32 on the single-step row) took ~15 min: ~4 h with SEEDS=3 (not run as one
+# pass).
 #
 # Resumable: the ~3.5 h of SEEDS=3 rarely fit one sitting, so rerunning the script after an
 # interruption (Ctrl-C, a crash, a closed laptop) picks up where it stopped. A step whose output
