@@ -271,26 +271,28 @@ def main():
     ns = sorted(t_ad)
     res["time_growth_per_doubling"] = [t_ad[b] / t_ad[a] for a, b in zip(ns, ns[1:])]
 
-    # --- a training step (single-step loss, the default batch) ----------------------------------
+    # --- a training step (single-step loss) at `python train.py`'s batch (64) and at the batch of
+    # `train.py --rollout`'s warm start (16), which is most of the default recipe's steps
     m = WorldModel(ModelConfig()).to(dev)
     sig = SIGReg(num_directions=256).to(dev)
     cfg = dict(rollout=False, sigreg_weight=0.09)
-    B = 64
-    x = torch.randn(B, D.K + 2, 8, 16, 128, device=dev)
-    act = torch.randn(B, D.K + 1, 3, device=dev)
     opt = torch.optim.AdamW([p for p in m.parameters() if p.requires_grad], lr=1e-4)
+    for key, B in (("train", TR.DEFAULT_BATCH), ("train_warm", TR.DEFAULT_WARM_BATCH)):
+        x = torch.randn(B, D.K + 2, 8, 16, 128, device=dev)
+        act = torch.randn(B, D.K + 1, 3, device=dev)
 
-    def step():
-        loss, _ = TR.compute_loss(m, {"x": x, "a": act}, cfg, sig, torch.Generator(device=dev).manual_seed(0))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    t = timeit(step, reps=args.reps, sync=sync)
-    flops = 3 * m.predictor_flops(batch=B, T=D.K + 1)          # forward + backward ~ 3x forward
-    res["train"] = dict(batch=B, step_s=t, samples_per_s=B / t, predictor_gflops=flops / t / 1e9,
+        def step():
+            loss, _ = TR.compute_loss(m, {"x": x, "a": act}, cfg, sig, torch.Generator(device=dev).manual_seed(0))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        t = timeit(step, reps=args.reps if B >= 64 else 4 * args.reps, sync=sync)   # the small step: more reps
+        flops = 3 * m.predictor_flops(batch=B, T=D.K + 1)          # forward + backward ~ 3x forward
+        res[key] = dict(batch=B, step_s=t, samples_per_s=B / t, predictor_gflops=flops / t / 1e9,
                         mfu_fp32=flops / t / 1e9 / peak)
-    print(f"  train step (batch {B}, single-step): {t * 1e3:.0f} ms, {B / t:.0f} samples/s, predictor "
-          f"{flops / t / 1e9:.1f} GFLOP/s ({100 * flops / t / 1e9 / peak:.1f} % of fp32 matmul)")
+        print(f"  train step (batch {B}, single-step): {t * 1e3:.0f} ms, {B / t:.0f} samples/s, predictor "
+              f"{flops / t / 1e9:.1f} GFLOP/s ({100 * flops / t / 1e9 / peak:.1f} % of fp32 matmul)")
+    B = TR.DEFAULT_BATCH
     # --- SIGReg's trig sums (sigreg._TrigSums), forward + backward at the single-step default's shape:
     # L = (K+2) * 8 patch locations = 40 groups of B = 64 samples on M = 256 directions, in the chunks
     # of groups that stay in a CPU's cache (sigreg.group_chunk) against the whole tensor at once.
@@ -308,9 +310,9 @@ def main():
     print(f"  SIGReg trig sums {tuple(xs.shape)}, forward + backward: {t_ch * 1e3:.1f} ms in chunks of {rows} groups, "
           f"{t_whole * 1e3:.1f} ms whole (paired speedup {ratio:.2f}x)")
     # --- the ranking term's wrong futures (train.py --rank-weight): forward + backward of their rollout,
-    # B = 32 samples x M = 3 (the defaults), each sample's context shared by its M rows
-    # (shared_context, as ranking_loss runs it) against one copy of the context per row.
-    Bs, M = 32, 3
+    # B = train.py --rollout's batch (16) x M = 3 (the defaults), each sample's context shared by its
+    # M rows (shared_context, as ranking_loss runs it) against one copy of the context per row.
+    Bs, M = TR.DEFAULT_ROLLOUT_BATCH, 3
     zc = torch.randn(Bs, D.K + 1, *m.cfg.latent_grid, m.cfg.latent_dim, device=dev, requires_grad=True)
     ac, neg = torch.randn(Bs, D.K, 3, device=dev), torch.randn(Bs * M, D.F, 3, device=dev)
 
@@ -326,7 +328,7 @@ def main():
     res["rank_negatives"] = dict(batch=Bs, negatives=M, shared_s=t_sh, per_row_s=t_rows, speedup=ratio)
     print(f"  ranking term's wrong futures ({Bs} x {M}), rollout forward + backward: {t_sh * 1e3:.0f} ms with the "
           f"shared context, {t_rows * 1e3:.0f} ms with one per row (paired speedup {ratio:.2f}x)")
-    # --- a whole rollout-phase step (batch 32, forward + backward of compute_loss, no optimizer step):
+    # --- a whole rollout-phase step (batch Bs, forward + backward of compute_loss, no optimizer step):
     # plain (the paper's loss, --rank-weight 0), with the ranking term at every horizon
     # (--no-rank-final), and at the last one alone (--rollout's default, --rank-final, whose wrong
     # futures run their first F-1 calls without autograd). Each is alternated with the plain step:
