@@ -139,20 +139,32 @@ def scene_frames(ds, i):
 BATCH = 512
 
 
+def check_context(context):
+    """--context C: the planner's windows hold the last C of the K+1 context frames (1..K+1)."""
+    if not isinstance(context, (int, np.integer)) or not 1 <= context <= K + 1:
+        raise ValueError(f"--context {context}: the planner sees 1 to K+1 = {K + 1} context frames "
+                         f"(default {K + 1}, the paper's)")
+
+
 @torch.no_grad()
-def plan_costs(model, frames, a_hist, cand_poses, batch=BATCH, plain=False, whiten=None):
+def plan_costs(model, frames, a_hist, cand_poses, batch=BATCH, plain=False, whiten=None, context=K + 1):
     """Eq. 13 for every candidate of one scene.
     frames: (K+2, H, W, 3) uint8 -- the K+1 context frames then the goal frame I_{t+F}
     a_hist: (K, 3) logged actions a_{t-K..t-1}; cand_poses: (N, F, 3). Returns costs (N,).
+    context (--context C, not in the paper): roll out from the last C context frames z_{t-C+1..t}
+    (and their C-1 actions) with C-frame windows instead of the paper's K+1: the frame-causal
+    predictor was trained to predict from every prefix of its window (Eq. 18's L[0] covers them
+    all), so a shorter window is in its training distribution; it costs fewer tokens per call.
     plain: roll out with model.rollout (no shared-frame cache, every frame's output), the planner
     before plan_rollout existed: bit-identical to its numbers, ~1.4x slower.
     whiten: None for Eq. 13, or A (D, D) from error_whitening: the cost is then || (zhat - z) A ||^2,
     the Mahalanobis distance under the learned model's own error covariance (--cost mahalanobis)."""
+    check_context(context)
     dev = model.action_mean.device
-    x = torch.from_numpy(frames).to(dev).permute(0, 3, 1, 2)[None]         # (1, K+2, 3, H, W)
-    z = model.embed(x)                                                      # (1, K+2, h, w, d)
-    z_ctx, z_goal = z[:, :K + 1], z[:, K + 1]                                # (1, K+1, ...), (1, h, w, d)
-    a_ctx = torch.from_numpy(a_hist).float().to(dev)[None]                  # (1, K, 3)
+    x = torch.from_numpy(frames[K + 1 - context:]).to(dev).permute(0, 3, 1, 2)[None]   # (1, C+1, 3, H, W)
+    z = model.embed(x)                                                      # (1, C+1, h, w, d)
+    z_ctx, z_goal = z[:, :context], z[:, context]                            # (1, C, ...), (1, h, w, d)
+    a_ctx = torch.from_numpy(a_hist[K + 1 - context:]).float().to(dev)[None]  # (1, C-1, 3): a_{t-C+1..t-1}
     acts = torch.from_numpy(candidate_actions(cand_poses)).float().to(dev)  # (N, F, 3)
     costs = []
     for i in range(0, len(acts), batch):
@@ -221,9 +233,10 @@ MAX_WHITEN_DIM = 4096   # a full covariance of the dense variants' 16,384-number
 
 
 @torch.no_grad()
-def error_whitening(model, ds, n=2048, shrink=0.5, batch=64):
+def error_whitening(model, ds, n=2048, shrink=0.5, batch=64, context=K + 1):
     """The learned model's F-step errors under logged actions on n evenly spaced windows of ds (the
-    training split), the way plan_costs rolls out, turned into the whitening A of whitening_from_errors."""
+    training split), the way plan_costs rolls out (from `context` frames), turned into the whitening
+    A of whitening_from_errors."""
     if n < 2 or not 0 <= shrink <= 1:   # checked before the pass over the windows, not after it
         raise ValueError(f"--cost-windows {n} --cost-shrink {shrink}: the covariance needs at least 2 windows and "
                          f"a shrinkage in [0, 1] (defaults 2048 and 0.5)")
@@ -240,12 +253,13 @@ def error_whitening(model, ds, n=2048, shrink=0.5, batch=64):
         x = torch.from_numpy(fr).to(dev).view(len(ii), K + 2, *fr.shape[1:]).permute(0, 1, 4, 2, 3)  # (b, K+2, 3, H, W)
         z = model.embed(x)                                                # (b, K+2, h, w, d)
         a = torch.from_numpy(ds.actions[ii]).float().to(dev)              # (b, K+F, 3): a_{t-K..t+F-1}
-        z_hat = model.rollout(z[:, :K + 1], a[:, :K], a[:, K:])            # (b, F, h, w, d), the logged future
+        c0 = K + 1 - context                                              # the first context frame used
+        z_hat = model.rollout(z[:, c0:K + 1], a[:, c0:K], a[:, K:])        # (b, F, h, w, d), the logged future
         errors.append((z[:, K + 1] - z_hat[:, -1]).flatten(1).cpu())      # (b, D): e = z_{t+F} - zhat_{t+F}
     return whitening_from_errors(torch.cat(errors), shrink)
 
 
-def distance_sweep(model, ds, scenes, autocast, scales=np.linspace(0.5, 1.5, 11), whiten=None):
+def distance_sweep(model, ds, scenes, autocast, scales=np.linspace(0.5, 1.5, 11), whiten=None, context=K + 1):
     """Does the model know how FAR a candidate goes? For each scene, the candidates are the
     ground-truth path with every position scaled by s (headings kept): s = 1 is the truth, s = 0.8
     stops 20 % short. Returns the learned and the perfect world model's costs, each normalized by
@@ -258,7 +272,7 @@ def distance_sweep(model, ds, scenes, autocast, scales=np.linspace(0.5, 1.5, 11)
         gt = ds.poses[i, K + 1:]                                              # (F, 3)
         cand = np.stack([np.concatenate([gt[:, :2] * s, gt[:, 2:]], 1) for s in scales])   # (S, F, 3)
         with autocast:
-            lc = plan_costs(model, scene_frames(ds, i), ds.actions[i, :K], cand, whiten=whiten)
+            lc = plan_costs(model, scene_frames(ds, i), ds.actions[i, :K], cand, whiten=whiten, context=context)
             pc = perfect_costs(model, ds, i, cand)
         learned.append(lc / lc.max()); perfect.append(pc / pc.max())
         best.append((scales[lc.argmin()], scales[pc.argmin()]))
@@ -413,6 +427,9 @@ def parse_args(argv=None):
                     help="training windows whose errors estimate the covariance of --cost mahalanobis")
     ap.add_argument("--cost-shrink", type=float, default=0.5, metavar="S",
                     help="--cost mahalanobis: shrink the covariance toward its diagonal by S in [0, 1]")
+    ap.add_argument("--context", type=int, default=K + 1, metavar="C",
+                    help=f"context frames the planner rolls out from, 1..{K + 1} (default {K + 1}, the paper's K+1): "
+                         f"the last C frames, in C-frame windows; fewer are faster (not in the paper; README Planning)")
     ap.add_argument("--compile", action="store_true",
                     help="torch.compile the predictor (fuses its elementwise work; faster planning after a "
                          "one-off compile of its 8 graphs, minutes on 2 CPU cores, seconds with a warm cache; "
@@ -438,6 +455,10 @@ if __name__ == "__main__":
     keep_freed_memory()                          # before the first rollout allocates (see its docstring)
     if args.batch < 1:
         sys.exit(f"error: --batch {args.batch}: the candidates per rollout call must be a positive integer")
+    try:
+        check_context(args.context)
+    except ValueError as e:
+        sys.exit(f"error: {e}")
     device = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     try:
         sizes = vocab_sizes(args.vocab)
@@ -484,7 +505,8 @@ if __name__ == "__main__":
         try:
             train_ds = D.Dataset(data_dir, "train", load_frames=False)
             # each model's own error covariance (an ensemble's models err in their own directions)
-            whitens = [error_whitening(m, train_ds, args.cost_windows, args.cost_shrink).to(device) for m in models]
+            whitens = [error_whitening(m, train_ds, args.cost_windows, args.cost_shrink, context=args.context).to(device)
+                       for m in models]
         except (D.DataError, ValueError) as e:
             sys.exit(f"error: {e}")
         cost_name = f"mahalanobis ({min(args.cost_windows, len(train_ds))} windows, shrink {args.cost_shrink})"
@@ -511,7 +533,8 @@ if __name__ == "__main__":
                               enabled=args.dtype == "bf16")
     if args.distance_sweep > 0:
         far = [i for i in scenes if np.linalg.norm(ds.poses[i, -1, :2]) > 10.0]
-        r = distance_sweep(model, ds, evenly_spaced(far, args.distance_sweep), autocast, whiten=whitens[0])
+        r = distance_sweep(model, ds, evenly_spaced(far, args.distance_sweep), autocast, whiten=whitens[0],
+                           context=args.context)
         print(f"distance sweep, {r['scenes']} {args.split} scenes: costs of the true path scaled by s "
               f"(normalized by the max over s, mean over scenes)")
         print("s        " + " ".join(f"{s:5.2f}" for s in r["scales"]))
@@ -525,7 +548,7 @@ if __name__ == "__main__":
           f"{args.split} scenes, "
           + (f"{len(vocab)} candidates" if not sweep else
              f"sizes {','.join(map(str, sizes))} ({len(vocab)} distinct candidates in one rollout per scene)")
-          + f", {device}, {args.dtype}")
+          + f", {device}, {args.dtype}" + (f", {args.context} context frames" if args.context != K + 1 else ""))
 
     # --- the world model plans ---------------------------------------------------------------
     picks, sels, ranks = ({n: {} for n in sizes} for _ in range(3))           # per size, per scene
@@ -542,7 +565,8 @@ if __name__ == "__main__":
         cand = np.concatenate([vocab, ds.poses[i, K + 1:][None]])             # + ground truth (hit rate)
         t0 = time.perf_counter()
         with autocast:
-            costs = np.stack([plan_costs(m, frames, ds.actions[i, :K], cand, args.batch, args.plain_rollout, w)
+            costs = np.stack([plan_costs(m, frames, ds.actions[i, :K], cand, args.batch, args.plain_rollout, w,
+                                         args.context)
                               for m, w in zip(models, whitens)])              # (M, U+1), M = 1 but for an ensemble
         own = {n: ensemble_costs(costs[:, cols[n]]) for n in sizes}           # (n+1,) each size's candidates, then the truth
         sel = {n: int(np.argmin(own[n][:-1])) for n in sizes}                 # Eq. 14 over each V_sampled
@@ -600,7 +624,7 @@ if __name__ == "__main__":
                   f"{len(ps)} scenes, {n} candidates): {results['cost_rank_corr']:.3f}")
 
         results.update(vocab=n, model=variant, ckpt=",".join(ckpt_paths), ensemble=len(models), split=args.split,
-                       device=device, dtype=args.dtype, cost=cost_name,
+                       device=device, dtype=args.dtype, cost=cost_name, context=args.context,
                        rollout="plain" if args.plain_rollout else "plan_rollout",
                        # per scene: the picked vocabulary index, the ground truth's rank, EPDMS and FDE
                        # (compare two runs scene by scene)
@@ -610,7 +634,8 @@ if __name__ == "__main__":
         if sweep:  # time_s is None: each scene planned all sizes at once (bench.py times each size)
             results["sweep"] = dict(sizes=sizes, candidates=len(vocab), time_s=float(np.median(times)) if times else None)
         table([(label, results)] + list(base.items()),
-              f"zero-shot planning, {args.split} split, {n} candidates, cost {cost_name} ({device})")
+              f"zero-shot planning, {args.split} split, {n} candidates, cost {cost_name}"
+              + (f", {args.context} context frames" if args.context != K + 1 else "") + f" ({device})")
         path = (args.json.format(vocab=n) if args.json else
                 os.path.join(run_dir, f"plan_vocab{n}_{args.split}{suffix}.json"))
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)

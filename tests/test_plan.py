@@ -68,6 +68,35 @@ def test_batched_planning_equals_one_by_one(tiny_data):
     assert np.allclose(a, b, rtol=1e-4, atol=1e-5) and np.std(a) > 0
 
 
+def test_a_shorter_context_reads_only_the_last_frames(tiny_data):
+    # --context C: the costs depend on the last C context frames and their C-1 actions alone (older
+    # frames and actions replaced by noise change nothing, bit for bit; with all K+1 they change the
+    # costs), and the cached planner equals the plain rollout at every window length
+    torch.manual_seed(0)
+    cfg = ModelConfig(enc_dim=32, enc_depth=1, enc_heads=2, pred_dim=32, pred_depth=2, pred_heads=2,
+                      adaln_init="small")
+    m = WorldModel(cfg).eval()
+    ds = D.Dataset(tiny_data, "test")
+    cand = D.subsample_vocab(D.load_vocab(tiny_data), 16)
+    frames, a = ds.frames[ds.win[0, P.SCENE]], ds.actions[0, :D.K]
+    rng = np.random.default_rng(0)
+    for c in range(1, D.K + 2):
+        noisy_f, noisy_a = frames.copy(), a.copy()
+        noisy_f[:D.K + 1 - c] = rng.integers(0, 256, noisy_f[:D.K + 1 - c].shape, dtype=np.uint8)
+        noisy_a[:D.K + 1 - c] = rng.normal(size=noisy_a[:D.K + 1 - c].shape)
+        got = P.plan_costs(m, frames, a, cand, context=c)
+        assert np.std(got) > 0
+        assert np.allclose(got, P.plan_costs(m, frames, a, cand, context=c, plain=True), rtol=1e-4, atol=1e-5), c
+        if c <= D.K:
+            assert np.array_equal(got, P.plan_costs(m, noisy_f, noisy_a, cand, context=c)), c
+    assert np.array_equal(got, P.plan_costs(m, frames, a, cand))                    # C = K+1 is the default
+    noisy_f[0] = 255 - frames[0]                                                     # the oldest frame and action
+    noisy_a[0] = a[0] + 0.5
+    assert not np.allclose(got, P.plan_costs(m, noisy_f, noisy_a, cand), rtol=1e-3)  # matter with all K+1
+    with pytest.raises(ValueError, match="--context 0"):
+        P.plan_costs(m, frames, a, cand, context=0)
+
+
 def test_summarize_with_a_shared_scene_cache_equals_fresh_scenes(tiny_data):
     # plan.py scores its rows against one cache of ScoringScenes (the expert's human-filter
     # scores cached inside them); every row must score as if its scenes were built afresh.
@@ -113,7 +142,7 @@ def test_plan_script_end_to_end(tiny_data, tiny_ckpt, tmp_path, script_error, pa
     assert any(f.startswith("plan_viz_") for f in os.listdir(os.path.dirname(tiny_ckpt)))
     assert r_sweep.returncode == 0 and "mean |argmin s - 1|: learned" in r_sweep.stdout, r_sweep.stderr[-2000:]
     for bad, msg in ((["--vocab", "100000"], "larger than the vocabulary"), (["--vocab", "0"], "positive integer"),
-                     (["--batch", "0"], "--batch 0"),
+                     (["--batch", "0"], "--batch 0"), (["--context", "5"], "1 to K+1 = 4 context frames"),
                      (["--vocab", "16", "--cost", "mahalanobis", "--cost-windows", "1"], "at least 2 windows"),
                      (["--vocab", "16", "--cost", "mahalanobis", "--cost-shrink", "1.5"], "a shrinkage in [0, 1]"),
                      (["--ckpt", str(tmp_path / "none.pt")], "does not exist")):
