@@ -55,16 +55,22 @@ def test_oracle_world_model_finds_the_ground_truth(tiny_data):
     assert all(hits) and all(picks_ok)
 
 
-def test_batched_planning_equals_one_by_one(tiny_data):
+def small_model_and_scene(tiny_data):
+    """A random two-block model (AdaLN initialized small, so the actions matter from the start), the
+    tiny test split's first scene (its K+1 context frames and goal frame, its K logged actions) and
+    16 candidates."""
     torch.manual_seed(0)
     cfg = ModelConfig(enc_dim=32, enc_depth=1, enc_heads=2, pred_dim=32, pred_depth=2, pred_heads=2,
                       adaln_init="small")
-    m = WorldModel(cfg).eval()
     ds = D.Dataset(tiny_data, "test")
     cand = D.subsample_vocab(D.load_vocab(tiny_data), 16)
-    frames = ds.frames[ds.win[0, [0, 1, 2, 3, D.K + D.F]]]
-    a = P.plan_costs(m, frames, ds.actions[0, :D.K], cand, batch=1024)
-    b = P.plan_costs(m, frames, ds.actions[0, :D.K], cand, batch=1)
+    return WorldModel(cfg).eval(), ds.frames[ds.win[0, P.SCENE]], ds.actions[0, :D.K], cand
+
+
+def test_batched_planning_equals_one_by_one(tiny_data):
+    m, frames, acts, cand = small_model_and_scene(tiny_data)
+    a = P.plan_costs(m, frames, acts, cand, batch=1024)
+    b = P.plan_costs(m, frames, acts, cand, batch=1)
     assert np.allclose(a, b, rtol=1e-4, atol=1e-5) and np.std(a) > 0
 
 
@@ -72,13 +78,7 @@ def test_a_shorter_context_reads_only_the_last_frames(tiny_data):
     # --context C: the costs depend on the last C context frames and their C-1 actions alone (older
     # frames and actions replaced by noise change nothing, bit for bit; with all K+1 they change the
     # costs), and the cached planner equals the plain rollout at every window length
-    torch.manual_seed(0)
-    cfg = ModelConfig(enc_dim=32, enc_depth=1, enc_heads=2, pred_dim=32, pred_depth=2, pred_heads=2,
-                      adaln_init="small")
-    m = WorldModel(cfg).eval()
-    ds = D.Dataset(tiny_data, "test")
-    cand = D.subsample_vocab(D.load_vocab(tiny_data), 16)
-    frames, a = ds.frames[ds.win[0, P.SCENE]], ds.actions[0, :D.K]
+    m, frames, a, cand = small_model_and_scene(tiny_data)
     rng = np.random.default_rng(0)
     for c in range(1, D.K + 2):
         noisy_f, noisy_a = frames.copy(), a.copy()
