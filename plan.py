@@ -247,15 +247,15 @@ def error_whitening(model, ds, n=2048, shrink=0.5, batch=64, context=K + 1):
                          f"{MAX_WHITEN_DIM} for which a full error covariance is estimated here; use --cost l2")
     idx = evenly_spaced(np.arange(len(ds)), n)
     errors = []
+    c0 = K + 1 - context                                                  # the first context frame used
     for c in range(0, len(idx), batch):
         ii = idx[c:c + batch]
-        fr = ds.read_frames(ds.win[ii][:, SCENE].reshape(-1))             # (b*(K+2), H, W, 3)
-        x = torch.from_numpy(fr).to(dev).view(len(ii), K + 2, *fr.shape[1:]).permute(0, 1, 4, 2, 3)  # (b, K+2, 3, H, W)
-        z = model.embed(x)                                                # (b, K+2, h, w, d)
+        fr = ds.read_frames(ds.win[ii][:, SCENE[c0:]].reshape(-1))        # (b*(C+1), H, W, 3): the last C + goal
+        x = torch.from_numpy(fr).to(dev).view(len(ii), context + 1, *fr.shape[1:]).permute(0, 1, 4, 2, 3)  # (b, C+1, 3, H, W)
+        z = model.embed(x)                                                # (b, C+1, h, w, d)
         a = torch.from_numpy(ds.actions[ii]).float().to(dev)              # (b, K+F, 3): a_{t-K..t+F-1}
-        c0 = K + 1 - context                                              # the first context frame used
-        z_hat = model.rollout(z[:, c0:K + 1], a[:, c0:K], a[:, K:])        # (b, F, h, w, d), the logged future
-        errors.append((z[:, K + 1] - z_hat[:, -1]).flatten(1).cpu())      # (b, D): e = z_{t+F} - zhat_{t+F}
+        z_hat = model.rollout(z[:, :context], a[:, c0:K], a[:, K:])        # (b, F, h, w, d), the logged future
+        errors.append((z[:, context] - z_hat[:, -1]).flatten(1).cpu())    # (b, D): e = z_{t+F} - zhat_{t+F}
     return whitening_from_errors(torch.cat(errors), shrink)
 
 
@@ -544,11 +544,12 @@ if __name__ == "__main__":
               f"chance (a distance-blind cost) {r['argmin_err_chance']:.2f}")
         sys.exit(0)
     sweep = len(sizes) > 1
+    ctx_note = f", {args.context} context frames" if args.context != K + 1 else ""   # header and tables
     print(f"planning with {label} ({','.join(ckpt_paths)}) on {len(scenes)} "
           f"{args.split} scenes, "
           + (f"{len(vocab)} candidates" if not sweep else
              f"sizes {','.join(map(str, sizes))} ({len(vocab)} distinct candidates in one rollout per scene)")
-          + f", {device}, {args.dtype}" + (f", {args.context} context frames" if args.context != K + 1 else ""))
+          + f", {device}, {args.dtype}{ctx_note}")
 
     # --- the world model plans ---------------------------------------------------------------
     picks, sels, ranks = ({n: {} for n in sizes} for _ in range(3))           # per size, per scene
@@ -634,8 +635,7 @@ if __name__ == "__main__":
         if sweep:  # time_s is None: each scene planned all sizes at once (bench.py times each size)
             results["sweep"] = dict(sizes=sizes, candidates=len(vocab), time_s=float(np.median(times)) if times else None)
         table([(label, results)] + list(base.items()),
-              f"zero-shot planning, {args.split} split, {n} candidates, cost {cost_name}"
-              + (f", {args.context} context frames" if args.context != K + 1 else "") + f" ({device})")
+              f"zero-shot planning, {args.split} split, {n} candidates, cost {cost_name}{ctx_note} ({device})")
         path = (args.json.format(vocab=n) if args.json else
                 os.path.join(run_dir, f"plan_vocab{n}_{args.split}{suffix}.json"))
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
