@@ -276,7 +276,7 @@ def main():
     m = WorldModel(ModelConfig()).to(dev)
     sig = SIGReg(num_directions=256).to(dev)
     cfg = dict(rollout=False, sigreg_weight=0.09)
-    opt = torch.optim.AdamW([p for p in m.parameters() if p.requires_grad], lr=1e-4)
+    opt = torch.optim.AdamW([p for p in m.parameters() if p.requires_grad], lr=1e-4, foreach=True)   # as train.py
     for key, B in (("train", TR.DEFAULT_BATCH), ("train_warm", TR.DEFAULT_WARM_BATCH)):
         x = torch.randn(B, D.K + 2, 8, 16, 128, device=dev)
         act = torch.randn(B, D.K + 1, 3, device=dev)
@@ -292,6 +292,17 @@ def main():
                         mfu_fp32=flops / t / 1e9 / peak)
         print(f"  train step (batch {B}, single-step): {t * 1e3:.0f} ms, {B / t:.0f} samples/s, predictor "
               f"{flops / t / 1e9:.1f} GFLOP/s ({100 * flops / t / 1e9 / peak:.1f} % of fp32 matmul)")
+    # --- the AdamW update alone (the model's gradients from the last step): train.py's foreach=True,
+    # a few multi-tensor ops per parameter group, against the per-tensor loop that is torch's default
+    # on a CPU (bit-equal weights; the default on CUDA is foreach already)
+    def adamw(foreach):
+        o = torch.optim.AdamW([p for p in m.parameters() if p.requires_grad], lr=1e-4, foreach=foreach)
+        return o.step
+    t_fe, t_loop, ratio = alternate(adamw(True), adamw(False), 8 * args.reps, sync)
+    res["adamw_step"] = dict(params=sum(p.numel() for p in m.parameters() if p.requires_grad),
+                             foreach_s=t_fe, per_tensor_s=t_loop, speedup=ratio)
+    print(f"  AdamW update ({res['adamw_step']['params'] / 1e6:.2f}M parameters): {t_fe * 1e3:.2f} ms foreach, "
+          f"{t_loop * 1e3:.2f} ms per tensor (paired speedup {ratio:.2f}x)")
     B = TR.DEFAULT_BATCH
     # --- SIGReg's trig sums (sigreg._TrigSums), forward + backward at the single-step default's shape:
     # L = (K+2) * 8 patch locations = 40 groups of B = 64 samples on M = 256 directions, in the chunks

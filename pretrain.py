@@ -118,7 +118,8 @@ def main(argv=None):
     head = Head(cfg.enc_dim).to(device)
     sigreg = SIGReg(num_directions=256).to(device)
     params = list(enc.parameters()) + list(head.parameters())
-    opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=0.05, betas=(0.9, 0.95))
+    opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=0.05, betas=(0.9, 0.95),
+                            foreach=True)   # bit-equal to the per-tensor loop, faster on CPU (train.py)
     mean, std = wm.img_mean.to(device), wm.img_std.to(device)
     autocast = torch.autocast(device.split(":")[0], dtype=torch.bfloat16, enabled=args.dtype == "bf16")
     print(f"LeJEPA pretraining of the {sum(p.numel() for p in enc.parameters()) / 1e6:.2f}M-parameter encoder on "

@@ -790,9 +790,16 @@ if __name__ == "__main__":
     params = [p for p in model.parameters() if p.requires_grad]
     decay = [p for p in params if p.dim() >= 2]
     no_decay = [p for p in params if p.dim() < 2]
+    # foreach=True: AdamW's update as a few multi-tensor ops per parameter group instead of a loop
+    # of ops over the 52 parameter tensors. It is torch's default on CUDA only; on a CPU it does the
+    # same elementwise operations in the same order: the weights, optimizer state and losses of a
+    # 300 + 40-step --rollout run are bit-equal to the per-tensor loop's, a little faster (python
+    # bench.py prints the ratio). fused=True is ~5x faster than the loop (~5 ms of a ~90-ms batch-16
+    # step on 2 AVX2 cores) but rounds differently: every trained weight would change its bits.
     def make_optimizer():
         return torch.optim.AdamW([{"params": decay, "weight_decay": cfg["weight_decay"]},
-                                  {"params": no_decay, "weight_decay": 0.0}], lr=cfg["lr"], betas=(0.9, 0.95))
+                                  {"params": no_decay, "weight_decay": 0.0}], lr=cfg["lr"], betas=(0.9, 0.95),
+                                 foreach=True)
     opt = make_optimizer()
     if init is not None:
         model.load_state_dict(init["model"])

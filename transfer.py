@@ -225,7 +225,8 @@ def fit(policy, train_ds, train_feats, pose_std, cfg, device, val=None, log=prin
     decay = [p for p in params if p.dim() >= 2]
     no_decay = [p for p in params if p.dim() < 2]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg["weight_decay"]},
-                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg["lr"], betas=(0.9, 0.95))
+                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg["lr"], betas=(0.9, 0.95),
+                            foreach=True)   # bit-equal to the per-tensor loop, faster on CPU (train.py)
     history, t_last, run_loss = [], time.time(), []
     policy.train()
     for step in range(cfg["max_steps"]):
