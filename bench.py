@@ -276,7 +276,7 @@ def main():
     m = WorldModel(ModelConfig()).to(dev)
     sig = SIGReg(num_directions=256).to(dev)
     cfg = dict(rollout=False, sigreg_weight=0.09)
-    opt = torch.optim.AdamW([p for p in m.parameters() if p.requires_grad], lr=1e-4, foreach=True)   # as train.py
+    opt = TR.adamw([p for p in m.parameters() if p.requires_grad], 1e-4, 0.05)   # train.py's optimizer
     for key, B in (("train", TR.DEFAULT_BATCH), ("train_warm", TR.DEFAULT_WARM_BATCH)):
         x = torch.randn(B, D.K + 2, 8, 16, 128, device=dev)
         act = torch.randn(B, D.K + 1, 3, device=dev)

@@ -435,6 +435,21 @@ SCRATCH_ROLLOUT_BATCH = 32
 DEFAULT_RANK_WEIGHT = 0.3
 
 
+def adamw(params, lr, weight_decay):
+    """AdamW (betas 0.9, 0.95) with weight decay on the matrices only (dim >= 2), not on biases,
+    LayerNorm gains or LayerScale. transfer.py trains its head with the same optimizer.
+    foreach=True: the update as a few multi-tensor ops per parameter group instead of a loop of ops
+    over the parameter tensors. It is torch's default on CUDA only; on a CPU it does the same
+    elementwise operations in the same order: the weights, optimizer state and losses of a
+    300 + 40-step --rollout run are bit-equal to the per-tensor loop's, a little faster (python
+    bench.py prints the ratio). fused=True is ~5x faster than the loop (~5 ms of a ~90-ms batch-16
+    step on 2 AVX2 cores) but rounds differently: every trained weight would change its bits."""
+    decay = [p for p in params if p.dim() >= 2]
+    no_decay = [p for p in params if p.dim() < 2]
+    return torch.optim.AdamW([{"params": decay, "weight_decay": weight_decay},
+                              {"params": no_decay, "weight_decay": 0.0}], lr=lr, betas=(0.9, 0.95), foreach=True)
+
+
 def peak_lr(batch):
     """The default peak LR at a global batch: 1e-3 * sqrt(batch / 64) (LR ~ sqrt(batch), the paper's
     scaling). One function for the single-step run and --rollout's warm start, so that the warm
@@ -788,18 +803,8 @@ if __name__ == "__main__":
     acts = torch.from_numpy(train_ds.actions.reshape(-1, 3)).float()
     model.action_mean.copy_(acts.mean(0)); model.action_std.copy_(acts.std(0) + 1e-6)
     params = [p for p in model.parameters() if p.requires_grad]
-    decay = [p for p in params if p.dim() >= 2]
-    no_decay = [p for p in params if p.dim() < 2]
-    # foreach=True: AdamW's update as a few multi-tensor ops per parameter group instead of a loop
-    # of ops over the 52 parameter tensors. It is torch's default on CUDA only; on a CPU it does the
-    # same elementwise operations in the same order: the weights, optimizer state and losses of a
-    # 300 + 40-step --rollout run are bit-equal to the per-tensor loop's, a little faster (python
-    # bench.py prints the ratio). fused=True is ~5x faster than the loop (~5 ms of a ~90-ms batch-16
-    # step on 2 AVX2 cores) but rounds differently: every trained weight would change its bits.
     def make_optimizer():
-        return torch.optim.AdamW([{"params": decay, "weight_decay": cfg["weight_decay"]},
-                                  {"params": no_decay, "weight_decay": 0.0}], lr=cfg["lr"], betas=(0.9, 0.95),
-                                 foreach=True)
+        return adamw(params, cfg["lr"], cfg["weight_decay"])
     opt = make_optimizer()
     if init is not None:
         model.load_state_dict(init["model"])

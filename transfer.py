@@ -222,11 +222,7 @@ def fit(policy, train_ds, train_feats, pose_std, cfg, device, val=None, log=prin
     Batches come from np.random.default_rng([seed, step]) as in train.py, so a seed fixes the run.
     val: optional (val_ds, val_feats) scored every cfg['eval_interval'] steps. -> history list."""
     params = [p for p in policy.parameters() if p.requires_grad]
-    decay = [p for p in params if p.dim() >= 2]
-    no_decay = [p for p in params if p.dim() < 2]
-    opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg["weight_decay"]},
-                             {"params": no_decay, "weight_decay": 0.0}], lr=cfg["lr"], betas=(0.9, 0.95),
-                            foreach=True)   # bit-equal to the per-tensor loop, faster on CPU (train.py)
+    opt = T_.adamw(params, cfg["lr"], cfg["weight_decay"])
     history, t_last, run_loss = [], time.time(), []
     policy.train()
     for step in range(cfg["max_steps"]):
